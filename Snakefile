@@ -1,0 +1,35 @@
+# relight: photos of one object under unknown lighting -> relightable model.
+# Wiring only: configuration, validation, one include per stage, the targets.
+from snakemake.utils import min_version, validate
+
+min_version("9.20")
+
+
+configfile: "config/config.yaml"
+
+
+validate(config, "workflow/schemas/config.schema.yaml")
+
+
+include: "workflow/rules/common.smk"
+include: "workflow/rules/synthetic.smk"
+include: "workflow/rules/inventory.smk"
+include: "workflow/rules/linearise.smk"
+include: "workflow/rules/geometry.smk"
+include: "workflow/rules/visibility.smk"
+include: "workflow/rules/samples.smk"
+
+
+rule all:
+    input:
+        scene_outputs(DEFAULT_SCENE),
+    default_target: True
+
+
+# `snakemake --cores 2 scene=NAME` (no --config) is read by Snakemake as a target file
+# named "scene=NAME"; this rule makes that target run the scene.
+rule scene_target:
+    input:
+        lambda wildcards: scene_outputs(wildcards.scene),
+    output:
+        touch("scene={scene}"),

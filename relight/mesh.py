@@ -1,0 +1,226 @@
+"""Triangle meshes: loading, validation, vertex normals and areas, PLY output.
+
+Vertex order is sacred here: per-vertex results (samples, visibility, reflectance, ground truth)
+are indexed by vertex, so nothing in this module merges, reorders or removes vertices. Faces that
+are degenerate are dropped (and counted); vertices that no valid face uses are flagged invalid.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from relight.imageio import atomic_path
+
+__all__ = ["Mesh", "MeshError", "load_mesh", "save_mesh_ply", "vertex_areas", "vertex_normals"]
+
+log = logging.getLogger(__name__)
+
+
+class MeshError(ValueError):
+    """A mesh file that cannot be used; the message names the file."""
+
+
+@dataclass
+class Mesh:
+    """An indexed triangle mesh with per-vertex normals.
+
+    Attributes
+    ----------
+    vertices : ndarray of shape (n, 3), float64
+    faces : ndarray of shape (m, 3), int64
+    normals : ndarray of shape (n, 3), float64
+        Unit outward normals (zero where ``valid`` is False).
+    valid : ndarray of shape (n,), bool
+        Vertices with a usable normal, i.e. used by at least one non-degenerate face.
+    attributes : dict of str to ndarray of shape (n, ...)
+        Extra per-vertex data carried along (e.g. ground-truth albedo).
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    normals: np.ndarray
+    valid: np.ndarray
+    attributes: dict[str, np.ndarray] = field(default_factory=dict)
+
+    @property
+    def n_vertices(self) -> int:
+        return len(self.vertices)
+
+    @property
+    def diagonal(self) -> float:
+        """Length of the bounding-box diagonal."""
+        return float(np.linalg.norm(self.vertices.max(0) - self.vertices.min(0)))
+
+
+def _face_cross(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    v0, v1, v2 = (vertices[faces[:, k]] for k in range(3))
+    return np.cross(v1 - v0, v2 - v0)
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Area-weighted vertex normals.
+
+    Parameters
+    ----------
+    vertices : ndarray of shape (n, 3)
+    faces : ndarray of shape (m, 3), int
+        Counter-clockwise faces seen from outside.
+
+    Returns
+    -------
+    normals : ndarray of shape (n, 3), float64
+        Unit normals; zero where invalid.
+    valid : ndarray of shape (n,), bool
+        False for vertices on no face of non-zero area.
+    """
+    vertices = np.asarray(vertices, dtype=np.float64)
+    faces = np.asarray(faces)
+    if vertices.ndim != 2 or vertices.shape[1] != 3:
+        raise ValueError(f"{vertices.shape=} but expected (n, 3)")
+    if faces.ndim != 2 or faces.shape[1] != 3:
+        raise ValueError(f"{faces.shape=} but expected (m, 3)")
+    cross = _face_cross(vertices, faces)  # length = 2 x area: area weighting for free
+    acc = np.zeros_like(vertices)
+    for k in range(3):
+        np.add.at(acc, faces[:, k], cross)
+    norm = np.linalg.norm(acc, axis=1)
+    scale = np.maximum(norm, 1e-300)
+    valid = norm > 1e-12 * max(1.0, float(np.abs(vertices).max(initial=0.0))) ** 2
+    normals = np.where(valid[:, None], acc / scale[:, None], 0.0)
+    return normals, valid
+
+
+def vertex_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """One third of the area of the faces around each vertex, shape (n,)."""
+    area = 0.5 * np.linalg.norm(_face_cross(np.asarray(vertices, np.float64), faces), axis=1)
+    out = np.zeros(len(vertices))
+    for k in range(3):
+        np.add.at(out, faces[:, k], area / 3.0)
+    return out
+
+
+def _clean_faces(vertices: np.ndarray, faces: np.ndarray, source: str) -> np.ndarray:
+    if faces.ndim != 2 or faces.shape[1] != 3:
+        raise MeshError(f"{source}: faces have shape {faces.shape} but expected (m, 3) triangles")
+    if len(faces) == 0:
+        raise MeshError(f"{source}: the mesh has no faces")
+    if faces.min() < 0 or faces.max() >= len(vertices):
+        raise MeshError(
+            f"{source}: face indices span [{faces.min()}, {faces.max()}] "
+            f"but the mesh has {len(vertices)} vertices"
+        )
+    repeated = (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2])
+    repeated |= faces[:, 0] == faces[:, 2]
+    area2 = np.linalg.norm(_face_cross(vertices, faces), axis=1)
+    tiny = area2 <= 1e-14 * max(float(np.ptp(vertices, axis=0).max()), 1e-300) ** 2
+    degenerate = repeated | tiny
+    if degenerate.all():
+        raise MeshError(f"{source}: all {len(faces)} faces are degenerate (zero area)")
+    if degenerate.any():
+        log.warning("%s: dropped %d degenerate faces of %d", source, degenerate.sum(), len(faces))
+    return faces[~degenerate]
+
+
+def make_mesh(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    normals: np.ndarray | None = None,
+    *,
+    source: str = "mesh",
+    attributes: dict[str, np.ndarray] | None = None,
+) -> Mesh:
+    """Validate arrays and build a :class:`Mesh`, computing normals unless given."""
+    vertices = np.asarray(vertices, dtype=np.float64)
+    if vertices.ndim != 2 or vertices.shape[1] != 3 or len(vertices) < 3:
+        raise MeshError(f"{source}: vertices have shape {vertices.shape} but expected (n >= 3, 3)")
+    if not np.isfinite(vertices).all():
+        raise MeshError(f"{source}: {int((~np.isfinite(vertices)).any(1).sum())} vertices "
+                        "have NaN or infinite coordinates")
+    faces = _clean_faces(vertices, np.asarray(faces, dtype=np.int64), source)
+    computed, valid = vertex_normals(vertices, faces)
+    if normals is not None:
+        normals = np.asarray(normals, dtype=np.float64)
+        if normals.shape != vertices.shape:
+            raise MeshError(f"{source}: normals have shape {normals.shape}, "
+                            f"vertices {vertices.shape}")
+        length = np.linalg.norm(normals, axis=1)
+        good = np.isfinite(length) & (length > 1e-6)
+        normals = np.where(good[:, None], normals / np.where(good, length, 1)[:, None], computed)
+        normals = np.where(valid[:, None], normals, 0.0)
+    else:
+        normals = computed
+    used = np.zeros(len(vertices), dtype=bool)
+    used[faces.ravel()] = True
+    if (~used).any():
+        log.warning("%s: %d vertices are on no face and will get no result", source,
+                    (~used).sum())
+    return Mesh(vertices, faces, normals, valid & used, dict(attributes or {}))
+
+
+def load_mesh(path: str | Path) -> Mesh:
+    """Load a PLY/OBJ/OFF/STL mesh without touching its vertex order.
+
+    Normals stored in the file are kept; otherwise area-weighted normals are computed.
+
+    Raises
+    ------
+    MeshError
+        If the file is missing, unreadable, not a triangle mesh, or has no usable face.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise MeshError(f"{path}: mesh file does not exist")
+    if path.stat().st_size == 0:
+        raise MeshError(f"{path}: mesh file is empty")
+    try:
+        loaded = trimesh.load(path, process=False, force="mesh")
+    except Exception as err:  # trimesh raises many kinds
+        raise MeshError(f"{path}: cannot read mesh: {err}") from err
+    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.vertices) == 0:
+        raise MeshError(f"{path}: no triangle mesh found")
+    normals = None
+    if "vertex_normals" in loaded._cache.cache or path.suffix.lower() == ".ply":
+        raw = loaded.metadata.get("_ply_raw", {}).get("vertex", {}).get("data")
+        if raw is not None and {"nx", "ny", "nz"} <= set(raw.dtype.names or ()):
+            normals = np.stack([raw["nx"], raw["ny"], raw["nz"]], axis=1).astype(np.float64)
+    return make_mesh(loaded.vertices, loaded.faces, normals, source=str(path))
+
+
+def save_mesh_ply(path: str | Path, mesh: Mesh, colors: np.ndarray | None = None) -> None:
+    """Write a binary little-endian PLY with positions, normals and optional RGB colours.
+
+    ``colors`` is (n, 3) float in [0, 1] (stored as uint8) or uint8. Written atomically.
+    """
+    path = Path(path)
+    n = mesh.n_vertices
+    names = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
+    if colors is not None:
+        names += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    vert = np.empty(n, dtype=names)
+    for k, key in enumerate("xyz"):
+        vert[key] = mesh.vertices[:, k]
+        vert["n" + key] = mesh.normals[:, k]
+    if colors is not None:
+        col = np.asarray(colors)
+        if col.shape != (n, 3):
+            raise ValueError(f"{col.shape=} but expected ({n}, 3)")
+        if col.dtype != np.uint8:
+            col = np.clip(np.round(col * 255.0), 0, 255).astype(np.uint8)
+        vert["red"], vert["green"], vert["blue"] = col[:, 0], col[:, 1], col[:, 2]
+    face = np.empty(len(mesh.faces), dtype=[("n", "u1"), ("i", "<i4", (3,))])
+    face["n"] = 3
+    face["i"] = mesh.faces
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {n}"]
+    ply_type = {"<f4": "float", "u1": "uchar"}
+    header += [f"property {ply_type[t]} {k}" for k, t in names]
+    header += [f"element face {len(mesh.faces)}", "property list uchar int vertex_indices",
+               "end_header"]
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        fh.write(("\n".join(header) + "\n").encode("ascii"))
+        fh.write(vert.tobytes())
+        fh.write(face.tobytes())

@@ -1,0 +1,332 @@
+"""Samples: every vertex projected into every photo.
+
+For a vertex x and a photo with camera centre C, the sample is kept when x projects inside the
+image (``border_px`` away from its edges), faces the camera, and the segment from x to C is not
+blocked by the mesh (embree, origin offset along the normal). Its colour is the photo's linear
+RGB averaged over the vertex's footprint: a disc of the vertex's area (one third of its faces'
+areas, scaled by ``footprint_scale``) projected into the image, read from a mip pyramid by
+trilinear interpolation. Pixels outside the photo's validity mask (overexposed, invalid, or
+outside the user's mask) are left out of that average, and a sample whose footprint touches any
+of them gets zero confidence. Otherwise the confidence is cos(view angle), and zero when that is
+below ``min_cos_view`` (grazing views).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from relight.cameras import View
+from relight.imageio import atomic_path
+from relight.mesh import Mesh, vertex_areas
+from relight.raycast import RayCaster
+from relight.sphere import local_frames
+
+__all__ = [
+    "FLAG_GRAZING",
+    "FLAG_INVALID_PIXELS",
+    "PhotoSamples",
+    "SampleOptions",
+    "gather",
+    "load_samples",
+    "mip_pyramid",
+    "sample_photo",
+    "sample_pyramid",
+]
+
+log = logging.getLogger(__name__)
+
+#: Sample flags (bits of ``flags``).
+FLAG_INVALID_PIXELS = 1  # the footprint touches a masked, overexposed or invalid pixel
+FLAG_GRAZING = 2  # cos(view angle) below min_cos_view
+
+
+@dataclass(kw_only=True)
+class SampleOptions:
+    """Options of the samples stage (the ``samples:`` block of the config)."""
+
+    min_cos_view: float = 0.1
+    occlusion_offset: float = 1e-4
+    footprint_scale: float = 1.0
+    border_px: float = 2.0
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.min_cos_view <= 1:
+            raise ValueError(f"{self.min_cos_view=} but expected in [0, 1]")
+        if self.occlusion_offset <= 0 or self.footprint_scale <= 0 or self.border_px < 0:
+            raise ValueError(
+                f"{self.occlusion_offset=}, {self.footprint_scale=} must be > 0 and "
+                f"{self.border_px=} >= 0"
+            )
+
+
+@dataclass
+class PhotoSamples:
+    """The samples of one photo, one row per vertex seen.
+
+    Attributes
+    ----------
+    vertex : ndarray of shape (k,), int32
+    rgb : ndarray of shape (k, 3), float32
+        Linear RGB, footprint-filtered over the valid pixels.
+    confidence : ndarray of shape (k,), float32
+        In [0, 1]; zero for grazing views and footprints touching invalid pixels.
+    flags : ndarray of shape (k,), uint8
+        Bits FLAG_INVALID_PIXELS, FLAG_GRAZING.
+    view_world : ndarray of shape (k, 3), float32
+        Unit direction from the vertex towards the camera, world frame.
+    view_local : ndarray of shape (k, 3), float32
+        The same in the vertex's local frame (z = normal), see ``sphere.local_frames``.
+    uv : ndarray of shape (k, 2), float32
+        Projection in pixels (COLMAP convention).
+    footprint_px : ndarray of shape (k,), float32
+        Diameter of the filter footprint in pixels.
+    """
+
+    vertex: np.ndarray
+    rgb: np.ndarray
+    confidence: np.ndarray
+    flags: np.ndarray
+    view_world: np.ndarray
+    view_local: np.ndarray
+    uv: np.ndarray
+    footprint_px: np.ndarray
+
+    def save(self, path: str | Path, *, photo: str) -> None:
+        """Write as a compressed npz, atomically."""
+        with atomic_path(Path(path)) as tmp, open(tmp, "wb") as fh:
+            np.savez_compressed(fh, photo=np.array(photo), **self.__dict__)
+
+    @classmethod
+    def load(cls, path: str | Path) -> tuple[str, PhotoSamples]:
+        with np.load(path) as data:
+            fields = {k: data[k] for k in cls.__dataclass_fields__}
+            return str(data["photo"]), cls(**fields)
+
+
+def mip_pyramid(image: np.ndarray, valid: np.ndarray, levels: int
+                ) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
+    """A box-filter pyramid of the valid pixels.
+
+    Parameters
+    ----------
+    image : ndarray of shape (h, w, c)
+    valid : ndarray of shape (h, w), bool
+    levels : int
+        Number of levels (level 0 is the image itself).
+
+    Returns
+    -------
+    weighted : list of ndarray (h_k, w_k, c)
+        Sum-normalised premultiplied colour: mean of image * valid over each level's pixel.
+    weight : list of ndarray (h_k, w_k)
+        Mean of valid over each pixel (the fraction of valid pixels it covers).
+    all_valid : list of ndarray (h_k, w_k)
+        1 where every covered pixel is valid (the min-pyramid), else 0.
+
+    Notes
+    -----
+    Level k's pixel (r, c) covers level-0 pixels [2^k r, 2^k (r + 1)) x [2^k c, 2^k (c + 1));
+    odd sizes are padded with invalid pixels, so pixel centres stay at (c + 0.5) 2^k.
+    """
+    if image.ndim != 3 or image.shape[:2] != valid.shape:
+        raise ValueError(f"{image.shape=} and {valid.shape=} but expected (h, w, c) and (h, w)")
+    v = valid.astype(np.float32)
+    weighted = [image.astype(np.float32) * v[..., None]]
+    weight = [v]
+    all_valid = [v.copy()]
+    for _ in range(1, levels):
+        prev_c, prev_w, prev_a = weighted[-1], weight[-1], all_valid[-1]
+        h, w = prev_w.shape
+        if h == 1 and w == 1:
+            break
+        ph, pw = h + (h % 2), w + (w % 2)
+        pad = ((0, ph - h), (0, pw - w))
+        c = np.pad(prev_c, (*pad, (0, 0)))
+        wt = np.pad(prev_w, pad)
+        a = np.pad(prev_a, pad)
+        weighted.append(0.25 * (c[0::2, 0::2] + c[1::2, 0::2] + c[0::2, 1::2] + c[1::2, 1::2]))
+        weight.append(0.25 * (wt[0::2, 0::2] + wt[1::2, 0::2] + wt[0::2, 1::2] + wt[1::2, 1::2]))
+        all_valid.append(np.minimum(np.minimum(a[0::2, 0::2], a[1::2, 0::2]),
+                                    np.minimum(a[0::2, 1::2], a[1::2, 1::2])))
+    return weighted, weight, all_valid
+
+
+def _bilinear_taps(level_shape: tuple[int, int], x: np.ndarray, y: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    h, w = level_shape
+    x0 = np.floor(x).astype(np.int64)
+    y0 = np.floor(y).astype(np.int64)
+    fx = (x - x0).astype(np.float32)
+    fy = (y - y0).astype(np.float32)
+    xs = np.clip(np.stack([x0, x0 + 1, x0, x0 + 1], 1), 0, w - 1)
+    ys = np.clip(np.stack([y0, y0, y0 + 1, y0 + 1], 1), 0, h - 1)
+    wts = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], 1)
+    return ys, xs, wts, np.ones_like(fx)
+
+
+def sample_pyramid(pyramid: tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]],
+                   uv: np.ndarray, diameter_px: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Trilinear look-up of the valid-pixel mean over a footprint.
+
+    Parameters
+    ----------
+    pyramid : output of :func:`mip_pyramid`
+    uv : ndarray of shape (k, 2)
+        Pixel coordinates (COLMAP convention: pixel centres at +0.5).
+    diameter_px : ndarray of shape (k,)
+        Footprint diameter; level log2(diameter) is read (level 0 below one pixel).
+
+    Returns
+    -------
+    rgb : ndarray of shape (k, c), float32
+        Mean colour of the valid pixels in the footprint (0 where none is valid).
+    all_valid : ndarray of shape (k,), bool
+        True when no tap touches an invalid pixel.
+    """
+    weighted, weight, all_valid = pyramid
+    n_levels = len(weighted)
+    level = np.clip(np.log2(np.maximum(diameter_px, 1.0)), 0, n_levels - 1)
+    lo = np.floor(level).astype(np.int64)
+    hi = np.minimum(lo + 1, n_levels - 1)
+    frac = (level - lo).astype(np.float32)
+    k, c = len(uv), weighted[0].shape[2]
+    acc_c = np.zeros((k, c), np.float32)
+    acc_w = np.zeros(k, np.float32)
+    ok = np.ones(k, dtype=bool)
+    for which, lvl_weight in ((lo, 1.0 - frac), (hi, frac)):
+        for lvl in np.unique(which):
+            sel = np.nonzero(which == lvl)[0]
+            scale = 2.0**lvl
+            x = uv[sel, 0] / scale - 0.5
+            y = uv[sel, 1] / scale - 0.5
+            ys, xs, wts, _ = _bilinear_taps(weight[lvl].shape, x, y)
+            tw = wts * lvl_weight[sel, None]
+            acc_c[sel] += np.einsum("kt,ktc->kc", tw, weighted[lvl][ys, xs])
+            acc_w[sel] += np.einsum("kt,kt->k", tw, weight[lvl][ys, xs])
+            # a tap counts if it carries weight; a zero-weight tap may read anything
+            touched = (tw > 1e-6) & (all_valid[lvl][ys, xs] < 1.0)
+            ok[sel] &= ~touched.any(axis=1)
+    rgb = np.where(acc_w[:, None] > 1e-8, acc_c / np.maximum(acc_w, 1e-8)[:, None], 0.0)
+    return rgb.astype(np.float32), ok & (acc_w > 1e-8)
+
+
+def _footprint_px(view: View, points: np.ndarray, dirs_to_cam: np.ndarray,
+                  radius: np.ndarray) -> np.ndarray:
+    """Projected diameter of discs of ``radius`` facing the camera, any camera model."""
+    helper = np.where(np.abs(dirs_to_cam[:, 2:3]) < 0.9, [[0.0, 0.0, 1.0]], [[1.0, 0.0, 0.0]])
+    side = np.cross(dirs_to_cam, helper)
+    side /= np.linalg.norm(side, axis=1, keepdims=True)
+    uv0, _ = view.project(points)
+    uv1, _ = view.project(points + side * radius[:, None])
+    return np.asarray(2.0 * np.linalg.norm(uv1 - uv0, axis=1))
+
+
+def sample_photo(mesh: Mesh, view: View, image: np.ndarray, valid: np.ndarray,
+                 caster: RayCaster, options: SampleOptions,
+                 areas: np.ndarray | None = None) -> PhotoSamples:
+    """Sample one photo at every vertex that sees it.
+
+    Parameters
+    ----------
+    mesh : Mesh
+    view : View
+        The photo's camera; the image must be ``view.height x view.width``.
+    image : ndarray of shape (h, w, 3), float32
+        Linear RGB.
+    valid : ndarray of shape (h, w), bool
+        Pixels usable as data.
+    caster : RayCaster
+        Built on ``mesh``.
+    options : SampleOptions
+    areas : ndarray of shape (n,), optional
+        Vertex areas (computed when omitted).
+
+    Returns
+    -------
+    PhotoSamples
+    """
+    h, w = view.height, view.width
+    if image.shape != (h, w, 3):
+        raise ValueError(f"{image.shape=} but the camera of {view.name} expects ({h}, {w}, 3)")
+    if valid.shape != (h, w):
+        raise ValueError(f"{valid.shape=} but expected ({h}, {w})")
+    if areas is None:
+        areas = vertex_areas(mesh.vertices, mesh.faces)
+    idx = np.nonzero(mesh.valid)[0]
+    points = mesh.vertices[idx]
+    normals = mesh.normals[idx]
+    uv, depth = view.project(points)
+    b = options.border_px
+    inside = (depth > 0) & np.isfinite(uv).all(1)
+    inside &= (uv[:, 0] >= b) & (uv[:, 0] <= w - b) & (uv[:, 1] >= b) & (uv[:, 1] <= h - b)
+    to_cam = view.centre[None, :] - points
+    dist = np.linalg.norm(to_cam, axis=1)
+    dirs = to_cam / np.maximum(dist, 1e-300)[:, None]
+    cos_view = np.einsum("ij,ij->i", dirs, normals)
+    keep = inside & (cos_view > 0)
+    sel = np.nonzero(keep)[0]
+    offset = options.occlusion_offset * mesh.diagonal
+    origins = points[sel] + offset * normals[sel]
+    seg = view.centre[None, :] - origins
+    seg_len = np.linalg.norm(seg, axis=1)
+    blocked = caster.occluded(origins, seg / seg_len[:, None], tfar=seg_len)
+    sel = sel[~blocked]
+    log.info("%s: %d vertices in frame and facing, %d of them occluded, %d sampled",
+             view.name, keep.sum(), blocked.sum(), len(sel))
+
+    radius = options.footprint_scale * np.sqrt(areas[idx[sel]] / np.pi)
+    diameter = _footprint_px(view, points[sel], dirs[sel], radius)
+    n_levels = max(1, int(np.ceil(np.log2(max(float(diameter.max(initial=1.0)), 1.0)))) + 2)
+    pyramid = mip_pyramid(image, valid, n_levels)
+    rgb, all_valid = sample_pyramid(pyramid, uv[sel], diameter)
+
+    cos_sel = cos_view[sel]
+    grazing = cos_sel < options.min_cos_view
+    flags = np.where(all_valid, 0, FLAG_INVALID_PIXELS) | np.where(grazing, FLAG_GRAZING, 0)
+    confidence = np.where(flags == 0, cos_sel, 0.0)
+    frames, _ = local_frames(normals[sel])
+    view_local = np.einsum("kij,kj->ki", frames, dirs[sel])
+    return PhotoSamples(
+        vertex=idx[sel].astype(np.int32),
+        rgb=rgb,
+        confidence=confidence.astype(np.float32),
+        flags=flags.astype(np.uint8),
+        view_world=dirs[sel].astype(np.float32),
+        view_local=view_local.astype(np.float32),
+        uv=uv[sel].astype(np.float32),
+        footprint_px=diameter.astype(np.float32),
+    )
+
+
+def gather(paths: list[str | Path], out: str | Path) -> dict[str, int]:
+    """Concatenate per-photo sample files into one ``samples.npz`` with a ``photo`` index.
+
+    Returns the number of samples per photo.
+    """
+    names: list[str] = []
+    parts: list[PhotoSamples] = []
+    for p in paths:
+        name, s = PhotoSamples.load(p)
+        names.append(name)
+        parts.append(s)
+    fields = PhotoSamples.__dataclass_fields__
+    if parts:
+        merged = {k: np.concatenate([getattr(s, k) for s in parts]) for k in fields}
+    else:
+        merged = {k: np.zeros((0,)) for k in fields}
+    photo = np.concatenate([np.full(len(s.vertex), i, dtype=np.int16)
+                            for i, s in enumerate(parts)]) if parts else np.zeros(0, np.int16)
+    with atomic_path(Path(out)) as tmp, open(tmp, "wb") as fh:
+        np.savez_compressed(fh, photo_names=np.array(names), photo=photo, **merged)
+    return {n: len(s.vertex) for n, s in zip(names, parts, strict=True)}
+
+
+def load_samples(path: str | Path) -> dict[str, np.ndarray]:
+    """Read ``samples.npz`` into a dict of arrays (``photo_names``, ``photo``, ``vertex``, ...)."""
+    with np.load(path) as data:
+        return {k: data[k] for k in data.files}

@@ -1,0 +1,94 @@
+"""Tests of relight.cameras: COLMAP model I/O and projection."""
+
+import numpy as np
+import pycolmap
+import pytest
+from scipy.spatial.transform import Rotation
+
+from relight.cameras import (
+    CameraError,
+    _quaternion_from_rotation,
+    pinhole_view,
+    read_colmap_model,
+    write_colmap_text,
+)
+
+
+def _random_views(rng, k=5):
+    views = []
+    for i in range(k):
+        rot = Rotation.random(random_state=rng.integers(1 << 31)).as_matrix()
+        t = rng.normal(size=3)
+        views.append(pinhole_view(f"img_{i}.png", width=320, height=240, focal=300.0 + 10 * i,
+                                  cam_from_world=np.concatenate([rot, t[:, None]], 1)))
+    return views
+
+
+class TestQuaternion:
+    def test_matches_scipy(self):
+        rng = np.random.default_rng(0)
+        for rot in Rotation.random(200, random_state=0).as_matrix():
+            q = _quaternion_from_rotation(rot)
+            ref = Rotation.from_matrix(rot).as_quat(scalar_first=True)
+            ref = ref if ref[0] >= 0 else -ref
+            np.testing.assert_allclose(q, ref, atol=1e-12)
+        assert rng is not None
+
+    def test_identity_and_half_turns(self):
+        np.testing.assert_allclose(_quaternion_from_rotation(np.eye(3)), [1, 0, 0, 0])
+        q = _quaternion_from_rotation(np.diag([1.0, -1.0, -1.0]))
+        np.testing.assert_allclose(np.abs(q), [0, 1, 0, 0], atol=1e-12)
+
+
+class TestColmapModel:
+    def test_round_trip_through_pycolmap(self, tmp_path):
+        views = _random_views(np.random.default_rng(1))
+        write_colmap_text(tmp_path, views)
+        back = read_colmap_model(tmp_path)
+        assert [v.name for v in back] == [v.name for v in views]
+        for a, b in zip(views, back, strict=True):
+            np.testing.assert_allclose(a.cam_from_world, b.cam_from_world, atol=1e-9)
+            np.testing.assert_allclose(a.camera.params, b.camera.params)
+        rec = pycolmap.Reconstruction(str(tmp_path))
+        assert rec.num_reg_images() == len(views)
+
+    def test_missing_folder(self, tmp_path):
+        with pytest.raises(CameraError, match="does not exist"):
+            read_colmap_model(tmp_path / "nope")
+
+    def test_empty_folder(self, tmp_path):
+        with pytest.raises(CameraError, match="no COLMAP model"):
+            read_colmap_model(tmp_path)
+
+    def test_corrupt_model(self, tmp_path):
+        (tmp_path / "cameras.txt").write_text("1 PINHOLE 10\n")
+        (tmp_path / "images.txt").write_text("garbage\n")
+        with pytest.raises(CameraError, match="cannot read"):
+            read_colmap_model(tmp_path)
+
+
+class TestProject:
+    def test_pinhole_by_hand(self):
+        view = pinhole_view("a", width=200, height=100, focal=50.0,
+                            cam_from_world=np.concatenate([np.eye(3), [[0], [0], [2.0]]], 1))
+        uv, depth = view.project(np.array([[0.0, 0.0, 0.0], [0.4, -0.2, 2.0], [0, 0, -5.0]]))
+        np.testing.assert_allclose(uv[0], [100, 50])
+        np.testing.assert_allclose(uv[1], [100 + 50 * 0.1, 50 - 50 * 0.05])
+        np.testing.assert_allclose(depth, [2, 4, -3])
+        assert np.isnan(uv[2]).all()
+        np.testing.assert_allclose(view.centre, [0, 0, -2])
+
+    def test_centre_projects_nowhere_and_points_reproject(self):
+        view = _random_views(np.random.default_rng(2), 1)[0]
+        rng = np.random.default_rng(3)
+        pts_cam = np.column_stack([rng.uniform(-1, 1, (50, 2)), rng.uniform(2, 5, 50)])
+        rot, t = view.cam_from_world[:, :3], view.cam_from_world[:, 3]
+        pts_world = (pts_cam - t) @ rot
+        uv, depth = view.project(pts_world)
+        np.testing.assert_allclose(depth, pts_cam[:, 2])
+        np.testing.assert_allclose(uv[:, 0], 300 * pts_cam[:, 0] / pts_cam[:, 2] + 160)
+
+    def test_shape_error(self):
+        view = _random_views(np.random.default_rng(4), 1)[0]
+        with pytest.raises(ValueError, match=r"expected \(k, 3\)"):
+            view.project(np.zeros((4, 2)))

@@ -1,0 +1,163 @@
+# Input functions and helpers shared by the stage rules. No rules here.
+import json
+from pathlib import Path
+
+import yaml
+from snakemake.exceptions import WorkflowError
+
+from relight.scene import SceneError, load_scene, resolve_scene
+
+RESULTS = config["results"].rstrip("/") or "."
+SCENES_DIR = Path(workflow.basedir) / "config" / "scenes"
+with open(Path(workflow.basedir) / "workflow" / "schemas" / "scene.schema.yaml") as _fh:
+    SCENE_SCHEMA = yaml.safe_load(_fh)
+
+_SCENE_CACHE = {}
+
+
+def _load(spec):
+    if spec not in _SCENE_CACHE:
+        try:
+            scene = load_scene(resolve_scene(spec, SCENES_DIR), SCENE_SCHEMA)
+        except SceneError as err:
+            raise WorkflowError(str(err)) from None
+        _SCENE_CACHE[spec] = scene
+        _SCENE_CACHE.setdefault(scene.name, scene)
+    return _SCENE_CACHE[spec]
+
+
+# The configured scene may be a path; register it under its name so that wildcards find it.
+DEFAULT_SCENE = _load(config["scene"]).name
+
+
+def get_scene(name):
+    """The Scene for a results-folder name (a wildcard value)."""
+    return _load(name)
+
+
+def sdir(name):
+    return f"{RESULTS}/{name}"
+
+
+def scene_outputs(name):
+    """Final outputs of a scene: what `rule all` and `scene=NAME` build."""
+    scene = get_scene(name)
+    if scene.geometry_source != "given":
+        raise WorkflowError(
+            f"{scene.path}: geometry source 'reconstruct' needs the sfm/mvs/mesh stages, which "
+            "this version does not have yet; give a mesh and a COLMAP camera model "
+            "(geometry: {source: given, mesh: ..., cameras: ...})"
+        )
+    base = sdir(scene.name)
+    return [f"{base}/samples/samples.npz", f"{base}/visibility/visibility.npz"]
+
+
+wildcard_constraints:
+    scene=r"[A-Za-z0-9][A-Za-z0-9_.\-]*",
+    photo=r"[^/]+",
+
+
+# ---- photos, masks and cameras of a scene ---------------------------------------------------
+
+
+def synthetic_dir(wildcards):
+    return f"{sdir(wildcards.scene)}/synthetic"
+
+
+def inventory_inputs(wildcards):
+    """What the inventory reads: the photo and mask files (or the synthetic manifest) and cameras."""
+    scene = get_scene(wildcards.scene)
+    if scene.is_synthetic:
+        return {"manifest": f"{synthetic_dir(wildcards)}/manifest.json"}
+    from relight.scene import list_photos
+
+    photos_dir = scene.resolve(scene.data["photos"])
+    files = {"photos": [str(p) for p in list_photos(photos_dir)]}
+    masks_dir = scene.resolve(scene.data.get("masks"))
+    if masks_dir is not None:
+        files["masks"] = sorted(str(p) for p in masks_dir.iterdir() if p.is_file())
+    return files
+
+
+def inventory_params(wildcards):
+    scene = get_scene(wildcards.scene)
+    base = synthetic_dir(wildcards)
+    if scene.is_synthetic:
+        return {"photos": f"{base}/photos", "masks": f"{base}/masks",
+                "cameras": f"{base}/sparse", "encoding": scene.encoding}
+    geometry = scene.data["geometry"]
+    cameras = scene.resolve(geometry.get("cameras")) if geometry["source"] == "given" else None
+    return {
+        "photos": str(scene.resolve(scene.data["photos"])),
+        "masks": str(scene.resolve(scene.data.get("masks"))) if scene.data.get("masks") else None,
+        "cameras": str(cameras) if cameras else None,
+        "encoding": scene.encoding,
+    }
+
+
+def inventory(wildcards):
+    """The inventory (a checkpoint): photos accepted for this scene."""
+    path = checkpoints.inventory.get(scene=wildcards.scene).output.inventory
+    with open(path) as fh:
+        return json.load(fh)
+
+
+def photo_entry(wildcards):
+    for entry in inventory(wildcards)["photos"]:
+        if entry["stem"] == wildcards.photo:
+            return entry
+    raise WorkflowError(f"scene {wildcards.scene}: no usable photo named {wildcards.photo}")
+
+
+def linearise_inputs(wildcards):
+    entry = photo_entry(wildcards)
+    files = {"photo": entry["path"]}
+    if entry.get("mask"):
+        files["mask"] = entry["mask"]
+    return files
+
+
+def photo_stems(wildcards):
+    return [entry["stem"] for entry in inventory(wildcards)["photos"]]
+
+
+# ---- geometry ------------------------------------------------------------------------------
+
+
+def given_geometry_inputs(wildcards):
+    scene = get_scene(wildcards.scene)
+    if scene.is_synthetic:
+        base = synthetic_dir(wildcards)
+        return {"mesh": f"{base}/mesh.ply", "manifest": f"{base}/manifest.json"}
+    geometry = scene.data["geometry"]
+    cameras = scene.resolve(geometry["cameras"])
+    return {
+        "mesh": str(scene.resolve(geometry["mesh"])),
+        "cameras": [str(p) for p in sorted(cameras.iterdir()) if p.suffix in (".txt", ".bin")],
+    }
+
+
+def given_cameras_dir(wildcards):
+    scene = get_scene(wildcards.scene)
+    if scene.is_synthetic:
+        return f"{synthetic_dir(wildcards)}/sparse"
+    return str(scene.resolve(scene.data["geometry"]["cameras"]))
+
+
+def geometry_files(wildcards):
+    """Mesh and camera model every downstream stage reads."""
+    base = sdir(wildcards.scene)
+    return {"mesh": f"{base}/geometry/mesh.ply", "cameras": f"{base}/geometry/cameras"}
+
+
+def per_photo_samples(wildcards):
+    base = sdir(wildcards.scene)
+    return [f"{base}/samples/{stem}.npz" for stem in photo_stems(wildcards)]
+
+
+def synthetic_options(wildcards):
+    return dict(get_scene(wildcards.scene).data["synthetic"])
+
+
+def scene_dir(wildcards):
+    return str(get_scene(wildcards.scene).path.parent)

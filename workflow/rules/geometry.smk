@@ -1,0 +1,17 @@
+# Given geometry: validate the mesh (vertex order kept), compute normals, copy the camera model.
+# Scenes with reconstructed geometry will get these files from the sfm/mvs/mesh stages instead.
+
+
+rule geometry_given:
+    input:
+        unpack(given_geometry_inputs),
+    output:
+        mesh=f"{RESULTS}/{{scene}}/geometry/mesh.ply",
+        cameras=directory(f"{RESULTS}/{{scene}}/geometry/cameras"),
+        report=f"{RESULTS}/{{scene}}/geometry/report.json",
+    params:
+        cameras_dir=given_cameras_dir,
+    log:
+        f"{RESULTS}/{{scene}}/logs/geometry_given.log",
+    script:
+        "../scripts/geometry_given.py"

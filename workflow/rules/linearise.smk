@@ -1,0 +1,18 @@
+# linearise: decode each photo to linear RGB, mask overexposed and invalid pixels, apply the user mask.
+
+
+rule linearise:
+    input:
+        unpack(linearise_inputs),
+        inventory=f"{RESULTS}/{{scene}}/inventory.json",
+    output:
+        image=f"{RESULTS}/{{scene}}/images/{{photo}}.exr",
+        mask=f"{RESULTS}/{{scene}}/images/{{photo}}.mask.png",
+        stats=f"{RESULTS}/{{scene}}/images/{{photo}}.json",
+    params:
+        encoding=lambda wildcards: get_scene(wildcards.scene).encoding,
+        options=config["linearise"],
+    log:
+        f"{RESULTS}/{{scene}}/logs/linearise/{{photo}}.log",
+    script:
+        "../scripts/linearise.py"

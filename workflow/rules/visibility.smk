@@ -1,0 +1,17 @@
+# visibility: for every vertex, which world directions the mesh blocks (octahedral map, embree).
+
+
+rule visibility:
+    input:
+        mesh=f"{RESULTS}/{{scene}}/geometry/mesh.ply",
+    output:
+        visibility=f"{RESULTS}/{{scene}}/visibility/visibility.npz",
+    params:
+        options=config["visibility"],
+    log:
+        f"{RESULTS}/{{scene}}/logs/visibility.log",
+    benchmark:
+        f"{RESULTS}/{{scene}}/benchmarks/visibility.tsv"
+    threads: 2
+    script:
+        "../scripts/visibility.py"

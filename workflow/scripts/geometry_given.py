@@ -1,0 +1,15 @@
+"""Validate and copy a given mesh and camera model (rule geometry_given)."""
+
+from relight.geometry import import_given_geometry
+from relight.logs import configure
+
+snakemake = snakemake  # type: ignore[name-defined]  # noqa: F821, PLW0127
+
+configure(snakemake.log[0])
+import_given_geometry(
+    snakemake.input.mesh,
+    snakemake.params.cameras_dir,
+    snakemake.output.mesh,
+    snakemake.output.cameras,
+    snakemake.output.report,
+)

@@ -1,0 +1,17 @@
+"""List the usable photos of a scene (checkpoint inventory)."""
+
+from relight.inventory import build_inventory, write_inventory
+from relight.logs import configure
+
+snakemake = snakemake  # type: ignore[name-defined]  # noqa: F821, PLW0127
+
+configure(snakemake.log[0])
+src = snakemake.params.sources
+result = build_inventory(
+    src["photos"],
+    masks_dir=src["masks"],
+    cameras_dir=src["cameras"],
+    on_unreadable=snakemake.params.on_unreadable,
+    encoding=src["encoding"],
+)
+write_inventory(snakemake.output.inventory, result)
