@@ -34,3 +34,5 @@ samples:
   footprint_scale: 1.0
   # Vertices projecting closer than this to the border get no sample (pixels).
   border_px: 2.0
+  # Footprints less valid than this (overexposed, masked pixels) get zero confidence.
+  min_valid_fraction: 0.98

@@ -317,7 +317,7 @@ def atomic_path(path: PathLike) -> Iterator[Path]:
     _fsync_dir(target.parent)
 
 
-def atomic_write_bytes(path: PathLike, data: bytes) -> None:
+def atomic_write_bytes(path: PathLike, data: bytes | bytearray | memoryview) -> None:
     """Write ``data`` to ``path`` atomically (see :func:`atomic_path`).
 
     Parameters

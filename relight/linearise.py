@@ -218,7 +218,9 @@ def overexposure_mask(
     if not math.isfinite(threshold):
         raise ValueError(f"level={level!r} but expected a finite number")
     radius = _check_radius(dilate_px)
-    mask = np.any(values >= threshold, axis=2)
+    mask = values[:, :, 0] >= threshold
+    for c in range(1, values.shape[2]):  # faster than np.any(axis=2) over a short last axis
+        mask |= values[:, :, c] >= threshold
     if radius == 0 or not mask.any():
         return mask
     grown = cv2.dilate(mask.view(np.uint8), _disc(radius))
@@ -249,7 +251,15 @@ def invalid_mask(pixels: npt.NDArray[np.number]) -> npt.NDArray[np.bool_]:
         values.dtype, np.complexfloating
     ):
         raise TypeError(f"{values.dtype=} but expected a real numeric dtype")
-    return np.any(~np.isfinite(values) | (values < 0), axis=2)
+    if not np.issubdtype(values.dtype, np.floating):
+        return np.any(values < 0, axis=2)
+    # valid <=> 0 <= v < inf; NaN fails both comparisons, -0.0 passes
+    ok = np.ones(values.shape[:2], dtype=bool)
+    for c in range(values.shape[2]):
+        channel = values[:, :, c]
+        ok &= channel >= 0
+        ok &= channel < np.inf
+    return ~ok
 
 
 # --------------------------------------------------------------------------------------------
@@ -332,7 +342,11 @@ def linearise(
         rgb = pixels.copy()
     else:
         overexposed = overexposure_mask(pixels, opts.overexposure_level, opts.dilate_px)
-        rgb = srgb_to_linear(pixels) if opts.encoding is Encoding.SRGB else pixels.copy()
+        if opts.encoding is Encoding.SRGB:
+            decoded = _srgb_decode_codes(pixels, photo.bit_depth)
+            rgb = srgb_to_linear(pixels) if decoded is None else decoded
+        else:
+            rgb = pixels.copy()
     rgb[invalid] = 0.0
     valid = on_object & ~overexposed & ~invalid
     stats = {
@@ -365,6 +379,28 @@ def _apply_cctf(
         part = slice(start, start + _CHUNK)
         flat_out[part] = function(flat_in[part], function="sRGB")
     return out
+
+
+def _srgb_decode_codes(
+    pixels: npt.NDArray[np.float32], bit_depth: int
+) -> npt.NDArray[np.float32] | None:
+    """:func:`srgb_to_linear` by table look-up for values that are all ``code / (2**bits - 1)``.
+
+    Bit-identical to ``srgb_to_linear(pixels)`` (the table is made with it) and about four times
+    faster on a photo; None when some value is not such a code (a hand-made Photo).
+    """
+    levels = np.float32((1 << bit_depth) - 1)
+    with np.errstate(invalid="ignore"):
+        codes = np.rint(pixels * levels)
+    if not (codes.min() >= 0 and codes.max() <= levels):  # also False for NaN
+        return None
+    index = codes.astype(np.uint8 if bit_depth == 8 else np.uint16)
+    if not np.array_equal(index.astype(np.float32) / levels, pixels):
+        return None
+    table = srgb_to_linear(np.arange(int(levels) + 1, dtype=np.float32) / levels)
+    if bit_depth == 8:
+        return np.asarray(cv2.LUT(index, table), dtype=np.float32)  # 3x faster than indexing
+    return table[index]
 
 
 def _check_image(arr: np.ndarray, name: str) -> np.ndarray:

@@ -39,6 +39,7 @@ from embreex.mesh_construction import TriangleMesh
 __all__ = ["RayCaster", "default_threads"]
 
 _T = TypeVar("_T")
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
 def default_threads() -> int:
@@ -63,15 +64,18 @@ def _as_points(name: str, array: np.ndarray, rows: int | None = None) -> np.ndar
 
 
 def _as_bound(name: str, value: float | np.ndarray, k: int) -> np.ndarray:
-    """Validate a scalar or (k,) ray bound and return it as float64 of shape (k,)."""
+    """Validate a scalar or (k,) ray bound; return it as float64 of shape () or (k,)."""
     array = np.asarray(value, dtype=np.float64)
-    if array.ndim == 0:
-        array = np.full(k, float(array))
-    elif array.shape != (k,):
+    if array.ndim != 0 and array.shape != (k,):
         raise ValueError(f"{name}.shape={array.shape} but expected a scalar or ({k},)")
     if np.isnan(array).any():
         raise ValueError(f"{name} holds NaN")
     return array
+
+
+def _part(bound: np.ndarray, s: slice) -> np.ndarray:
+    """The rays ``s`` of a bound of shape () (shared by all rays) or (k,)."""
+    return bound if bound.ndim == 0 else bound[s]
 
 
 class RayCaster:
@@ -197,11 +201,14 @@ class RayCaster:
     def _embree_rays(
         origins: np.ndarray, directions: np.ndarray, near: np.ndarray, far: np.ndarray, start: int
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Unit float32 directions, origins moved to tnear, float32 distances tfar - tnear.
+        """Embree's input for one chunk of rays.
 
-        Returns also the float64 lengths ``tfar - tnear`` for the empty-interval test;
-        ``start`` is the index of the first ray, for error messages.
+        Returns float32 origins moved to ``tnear``, float32 unit directions, float32 distances
+        ``max(tfar - tnear, 0)`` and a bool mask of the rays whose interval is not empty (of
+        shape (k,), or () when the bounds are shared). ``near`` and ``far`` have shape () or
+        (k,); ``start`` is the index of the first ray, for error messages.
         """
+        k = origins.shape[0]
         # Normalised in the input's precision (float32 input stays float32: it is what Embree
         # gets anyway, and it halves the memory traffic of this per-ray work).
         norm = np.sqrt(np.einsum("ij,ij->i", directions, directions))
@@ -209,15 +216,21 @@ class RayCaster:
             bad = start + int(np.flatnonzero(~(norm > 0))[0])
             raise ValueError(f"directions[{bad}] has zero length but expected a non-zero vector")
         unit = directions / norm[:, None]
-        if near.any():
-            origins = origins + (near[:, None] * unit).astype(origins.dtype, copy=False)
+        if near.ndim or near != 0:
+            shift = (near[..., None] * unit).astype(origins.dtype, copy=False)
+            origins = origins + shift
         length = far - near
-        dists = np.ascontiguousarray(np.maximum(length, 0.0), dtype=np.float32)
+        # Beyond float32's range is as good as infinity (the cast would warn of overflow).
+        clipped = np.where(length > _FLOAT32_MAX, np.inf, np.maximum(length, 0.0))
+        if length.ndim == 0:
+            dists = np.full(k, float(clipped), dtype=np.float32)
+        else:
+            dists = clipped.astype(np.float32)
         return (
             np.ascontiguousarray(origins, dtype=np.float32),
             np.ascontiguousarray(unit, dtype=np.float32),
             dists,
-            length,
+            length > 0,
         )
 
     # ------------------------------------------------------------------ queries
@@ -265,12 +278,12 @@ class RayCaster:
         k = origins.shape[0]
 
         def work(s: slice) -> np.ndarray:
-            org, unit, dists, length = self._embree_rays(
-                origins[s], directions[s], near[s], far[s], s.start
+            org, unit, dists, nonempty = self._embree_rays(
+                origins[s], directions[s], _part(near, s), _part(far, s), s.start
             )
             ids = self._scene.run(org, unit, dists=dists, query="OCCLUDED")
             # embreex returns 0 for an occluded ray and -1 otherwise.
-            return (np.asarray(ids) == 0) & (length > 0)
+            return (np.asarray(ids) == 0) & nonempty
 
         parts = self._map_chunks(k, work)
         return np.concatenate(parts) if parts else np.zeros(0, dtype=bool)
@@ -309,15 +322,15 @@ class RayCaster:
         k = origins.shape[0]
 
         def work(s: slice) -> tuple[np.ndarray, np.ndarray]:
-            org, unit, dists, length = self._embree_rays(
-                origins[s], directions[s], near[s], far[s], s.start
+            org, unit, dists, nonempty = self._embree_rays(
+                origins[s], directions[s], _part(near, s), _part(far, s), s.start
             )
             out = self._scene.run(org, unit, dists=dists, query="INTERSECT", output=True)
             face = np.asarray(out["primID"], dtype=np.int64)
-            face[~(length > 0)] = -1
+            face[~nonempty] = -1
             miss = face < 0
             face[miss] = -1
-            t = np.asarray(out["tfar"], dtype=np.float64) + near[s]
+            t = np.asarray(out["tfar"], dtype=np.float64) + _part(near, s)
             t[miss] = np.inf
             return t, face
 

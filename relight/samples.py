@@ -6,9 +6,14 @@ blocked by the mesh (embree, origin offset along the normal). Its colour is the 
 RGB averaged over the vertex's footprint: a disc of the vertex's area (one third of its faces'
 areas, scaled by ``footprint_scale``) projected into the image, read from a mip pyramid by
 trilinear interpolation. Pixels outside the photo's validity mask (overexposed, invalid, or
-outside the user's mask) are left out of that average, and a sample whose footprint touches any
-of them gets zero confidence. Otherwise the confidence is cos(view angle), and zero when that is
-below ``min_cos_view`` (grazing views).
+outside the user's mask) are left out of that average, and a sample whose footprint is less than
+``min_valid_fraction`` valid gets zero confidence. Otherwise the confidence is cos(view angle),
+and zero when that is below ``min_cos_view`` (grazing views).
+
+Occlusion is tested twice, and either ray blocked hides the vertex: from the vertex (origin
+offset along the normal, against self-hits) to the camera, and from the camera to within two
+offsets of the vertex, which is what the camera sees and catches occluders that the offset
+origin slips past at silhouettes.
 """
 
 from __future__ import annotations
@@ -52,8 +57,11 @@ class SampleOptions:
     occlusion_offset: float = 1e-4
     footprint_scale: float = 1.0
     border_px: float = 2.0
+    min_valid_fraction: float = 0.98
 
     def __post_init__(self) -> None:
+        if not 0 < self.min_valid_fraction <= 1:
+            raise ValueError(f"{self.min_valid_fraction=} but expected in (0, 1]")
         if not 0 <= self.min_cos_view <= 1:
             raise ValueError(f"{self.min_cos_view=} but expected in [0, 1]")
         if self.occlusion_offset <= 0 or self.footprint_scale <= 0 or self.border_px < 0:
@@ -84,6 +92,8 @@ class PhotoSamples:
         Projection in pixels (COLMAP convention).
     footprint_px : ndarray of shape (k,), float32
         Diameter of the filter footprint in pixels.
+    valid_fraction : ndarray of shape (k,), float32
+        Fraction of the footprint's pixels that are valid (the colour averages those only).
     """
 
     vertex: np.ndarray
@@ -94,6 +104,7 @@ class PhotoSamples:
     view_local: np.ndarray
     uv: np.ndarray
     footprint_px: np.ndarray
+    valid_fraction: np.ndarray
 
     def save(self, path: str | Path, *, photo: str) -> None:
         """Write as a compressed npz, atomically."""
@@ -108,7 +119,7 @@ class PhotoSamples:
 
 
 def mip_pyramid(image: np.ndarray, valid: np.ndarray, levels: int
-                ) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
+                ) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """A box-filter pyramid of the valid pixels.
 
     Parameters
@@ -121,11 +132,9 @@ def mip_pyramid(image: np.ndarray, valid: np.ndarray, levels: int
     Returns
     -------
     weighted : list of ndarray (h_k, w_k, c)
-        Sum-normalised premultiplied colour: mean of image * valid over each level's pixel.
+        Premultiplied colour: mean of image * valid over each level's pixel.
     weight : list of ndarray (h_k, w_k)
         Mean of valid over each pixel (the fraction of valid pixels it covers).
-    all_valid : list of ndarray (h_k, w_k)
-        1 where every covered pixel is valid (the min-pyramid), else 0.
 
     Notes
     -----
@@ -137,9 +146,8 @@ def mip_pyramid(image: np.ndarray, valid: np.ndarray, levels: int
     v = valid.astype(np.float32)
     weighted = [image.astype(np.float32) * v[..., None]]
     weight = [v]
-    all_valid = [v.copy()]
     for _ in range(1, levels):
-        prev_c, prev_w, prev_a = weighted[-1], weight[-1], all_valid[-1]
+        prev_c, prev_w = weighted[-1], weight[-1]
         h, w = prev_w.shape
         if h == 1 and w == 1:
             break
@@ -147,12 +155,9 @@ def mip_pyramid(image: np.ndarray, valid: np.ndarray, levels: int
         pad = ((0, ph - h), (0, pw - w))
         c = np.pad(prev_c, (*pad, (0, 0)))
         wt = np.pad(prev_w, pad)
-        a = np.pad(prev_a, pad)
         weighted.append(0.25 * (c[0::2, 0::2] + c[1::2, 0::2] + c[0::2, 1::2] + c[1::2, 1::2]))
         weight.append(0.25 * (wt[0::2, 0::2] + wt[1::2, 0::2] + wt[0::2, 1::2] + wt[1::2, 1::2]))
-        all_valid.append(np.minimum(np.minimum(a[0::2, 0::2], a[1::2, 0::2]),
-                                    np.minimum(a[0::2, 1::2], a[1::2, 1::2])))
-    return weighted, weight, all_valid
+    return weighted, weight
 
 
 def _bilinear_taps(level_shape: tuple[int, int], x: np.ndarray, y: np.ndarray
@@ -168,7 +173,7 @@ def _bilinear_taps(level_shape: tuple[int, int], x: np.ndarray, y: np.ndarray
     return ys, xs, wts, np.ones_like(fx)
 
 
-def sample_pyramid(pyramid: tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]],
+def sample_pyramid(pyramid: tuple[list[np.ndarray], list[np.ndarray]],
                    uv: np.ndarray, diameter_px: np.ndarray
                    ) -> tuple[np.ndarray, np.ndarray]:
     """Trilinear look-up of the valid-pixel mean over a footprint.
@@ -185,19 +190,20 @@ def sample_pyramid(pyramid: tuple[list[np.ndarray], list[np.ndarray], list[np.nd
     -------
     rgb : ndarray of shape (k, c), float32
         Mean colour of the valid pixels in the footprint (0 where none is valid).
-    all_valid : ndarray of shape (k,), bool
-        True when no tap touches an invalid pixel.
+    valid_fraction : ndarray of shape (k,), float32
+        Fraction of the footprint's (filter-weighted) pixels that are valid.
     """
-    weighted, weight, all_valid = pyramid
+    weighted, weight = pyramid
     n_levels = len(weighted)
-    level = np.clip(np.log2(np.maximum(diameter_px, 1.0)), 0, n_levels - 1)
+    # Level l's bilinear tent has a standard deviation of 0.41 x 2^l pixels; a box of width D
+    # has 0.29 D: read level log2(D / sqrt 2) so that the two match.
+    level = np.clip(np.log2(np.maximum(diameter_px / np.sqrt(2.0), 1.0)), 0, n_levels - 1)
     lo = np.floor(level).astype(np.int64)
     hi = np.minimum(lo + 1, n_levels - 1)
     frac = (level - lo).astype(np.float32)
     k, c = len(uv), weighted[0].shape[2]
     acc_c = np.zeros((k, c), np.float32)
     acc_w = np.zeros(k, np.float32)
-    ok = np.ones(k, dtype=bool)
     for which, lvl_weight in ((lo, 1.0 - frac), (hi, frac)):
         for lvl in np.unique(which):
             sel = np.nonzero(which == lvl)[0]
@@ -208,11 +214,8 @@ def sample_pyramid(pyramid: tuple[list[np.ndarray], list[np.ndarray], list[np.nd
             tw = wts * lvl_weight[sel, None]
             acc_c[sel] += np.einsum("kt,ktc->kc", tw, weighted[lvl][ys, xs])
             acc_w[sel] += np.einsum("kt,kt->k", tw, weight[lvl][ys, xs])
-            # a tap counts if it carries weight; a zero-weight tap may read anything
-            touched = (tw > 1e-6) & (all_valid[lvl][ys, xs] < 1.0)
-            ok[sel] &= ~touched.any(axis=1)
     rgb = np.where(acc_w[:, None] > 1e-8, acc_c / np.maximum(acc_w, 1e-8)[:, None], 0.0)
-    return rgb.astype(np.float32), ok & (acc_w > 1e-8)
+    return rgb.astype(np.float32), np.clip(acc_w, 0.0, 1.0)
 
 
 def _footprint_px(view: View, points: np.ndarray, dirs_to_cam: np.ndarray,
@@ -270,11 +273,14 @@ def sample_photo(mesh: Mesh, view: View, image: np.ndarray, valid: np.ndarray,
     cos_view = np.einsum("ij,ij->i", dirs, normals)
     keep = inside & (cos_view > 0)
     sel = np.nonzero(keep)[0]
+    # Two rays per vertex (see the module's docstring); either one blocked hides it.
     offset = options.occlusion_offset * mesh.diagonal
     origins = points[sel] + offset * normals[sel]
     seg = view.centre[None, :] - origins
     seg_len = np.linalg.norm(seg, axis=1)
     blocked = caster.occluded(origins, seg / seg_len[:, None], tfar=seg_len)
+    cam_origins = np.broadcast_to(view.centre, (len(sel), 3))
+    blocked |= caster.occluded(cam_origins, -dirs[sel], tfar=np.maximum(dist[sel] - 2 * offset, 0))
     sel = sel[~blocked]
     log.info("%s: %d vertices in frame and facing, %d of them occluded, %d sampled",
              view.name, keep.sum(), blocked.sum(), len(sel))
@@ -283,11 +289,12 @@ def sample_photo(mesh: Mesh, view: View, image: np.ndarray, valid: np.ndarray,
     diameter = _footprint_px(view, points[sel], dirs[sel], radius)
     n_levels = max(1, int(np.ceil(np.log2(max(float(diameter.max(initial=1.0)), 1.0)))) + 2)
     pyramid = mip_pyramid(image, valid, n_levels)
-    rgb, all_valid = sample_pyramid(pyramid, uv[sel], diameter)
+    rgb, valid_fraction = sample_pyramid(pyramid, uv[sel], diameter)
 
     cos_sel = cos_view[sel]
     grazing = cos_sel < options.min_cos_view
-    flags = np.where(all_valid, 0, FLAG_INVALID_PIXELS) | np.where(grazing, FLAG_GRAZING, 0)
+    clean = valid_fraction >= options.min_valid_fraction
+    flags = np.where(clean, 0, FLAG_INVALID_PIXELS) | np.where(grazing, FLAG_GRAZING, 0)
     confidence = np.where(flags == 0, cos_sel, 0.0)
     frames, _ = local_frames(normals[sel])
     view_local = np.einsum("kij,kj->ki", frames, dirs[sel])
@@ -300,6 +307,7 @@ def sample_photo(mesh: Mesh, view: View, image: np.ndarray, valid: np.ndarray,
         view_local=view_local.astype(np.float32),
         uv=uv[sel].astype(np.float32),
         footprint_px=diameter.astype(np.float32),
+        valid_fraction=valid_fraction.astype(np.float32),
     )
 
 

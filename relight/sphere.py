@@ -163,7 +163,8 @@ def oct_encode(dirs: npt.ArrayLike) -> FloatArray:
     Returns
     -------
     st : ndarray of shape (..., 2)
-        ``(s, t)`` in ``[-1, 1]^2``. Zero-length or non-finite directions give NaN.
+        ``(s, t)`` in ``[-1, 1]^2``. Zero-length or non-finite directions (or ones whose L1
+        norm overflows) give NaN.
 
     Raises
     ------
@@ -186,13 +187,16 @@ def oct_encode(dirs: npt.ArrayLike) -> FloatArray:
     .. [2] T. Engelhardt, C. Dachsbacher, "Octahedron environment maps", VMV 2008.
     """
     d = _as_dirs(dirs)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        p = d / np.sum(np.abs(d), axis=-1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        l1 = np.sum(np.abs(d), axis=-1, keepdims=True)
+        p = d / l1
     px, py, pz = p[..., 0], p[..., 1], p[..., 2]
     lower = pz < 0
     s = np.where(lower, (1.0 - np.abs(py)) * _sgn_plus(px), px)
     t = np.where(lower, (1.0 - np.abs(px)) * _sgn_plus(py), py)
-    return np.stack([s, t], axis=-1).astype(d.dtype, copy=False)
+    st = np.stack([s, t], axis=-1)
+    ok = np.isfinite(l1) & (l1 > 0)
+    return np.where(ok, st, np.nan).astype(d.dtype, copy=False)
 
 
 def _oct_lift(st: FloatArray) -> FloatArray:
@@ -281,11 +285,12 @@ def hemioct_encode(dirs: npt.ArrayLike) -> FloatArray:
     """
     d = _as_dirs(dirs)
     z = d[..., 2]
-    with np.errstate(invalid="ignore", divide="ignore"):
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         l1 = np.abs(d[..., 0]) + np.abs(d[..., 1]) + z
         px, py = d[..., 0] / l1, d[..., 1] / l1
     st = np.stack([px + py, px - py], axis=-1)
-    return np.where((z >= 0)[..., None], st, np.nan).astype(d.dtype, copy=False)
+    ok = (z >= 0) & np.isfinite(l1) & (l1 > 0)
+    return np.where(ok[..., None], st, np.nan).astype(d.dtype, copy=False)
 
 
 def _hemioct_lift(st: FloatArray) -> FloatArray:
@@ -1010,7 +1015,9 @@ def local_frames(normals: npt.ArrayLike) -> tuple[Float64Array, BoolArray]:
     return frames, valid
 
 
-def _check_frames_vecs(frames: npt.ArrayLike, vecs: npt.ArrayLike) -> tuple[Any, Any]:
+def _check_frames_vecs(
+    frames: npt.ArrayLike, vecs: npt.ArrayLike
+) -> tuple[Float64Array, Float64Array]:
     f = np.asarray(frames, dtype=np.float64)
     v = np.asarray(vecs, dtype=np.float64)
     if f.ndim != 3 or f.shape[1:] != (3, 3):

@@ -37,7 +37,10 @@ __all__ = [
     "mitsuba_scene",
     "procedural_mesh",
     "sky_envmap",
+    "footprint_radiance",
+    "trace_hits",
     "trace_radiance",
+    "vertex_targets",
 ]
 
 log = logging.getLogger(__name__)
@@ -530,7 +533,7 @@ def mitsuba_scene(
         "principal_point_offset_y": (cy - 0.5 * view.height) / view.height,
         "to_world": mi.ScalarTransform4f(mitsuba_to_world(view)),
         "film": {"type": "hdrfilm", "width": view.width, "height": view.height,
-                 "pixel_format": "rgb", "rfilter": {"type": "gaussian"}},
+                 "pixel_format": "rgb", "rfilter": {"type": "box"}},
         "sampler": {"type": "independent", "sample_count": spp},
     }
     return mi.load_dict({
@@ -587,6 +590,61 @@ def trace_radiance(scene: Any, origins: np.ndarray, targets: np.ndarray, *, spp:
     mean = total / spp
     var = np.maximum(total_sq / spp - mean**2, 0.0)
     return mean, np.sqrt(var / max(spp - 1, 1))
+
+
+def vertex_targets(mesh: Mesh, vertex_ids: np.ndarray, nudge: float = 1e-3) -> np.ndarray:
+    """Points a hair inside a face next to each vertex, shape (k, 3).
+
+    A ray aimed exactly at a mesh vertex can slip between the triangles that share it (float32,
+    non-watertight intersection tests); aiming ``nudge`` of the way towards the centroid of one
+    adjacent face hits the surface where its attributes equal the vertex's to O(nudge).
+    """
+    first_face = np.full(mesh.n_vertices, -1, dtype=np.int64)
+    for k in range(3):
+        first_face[mesh.faces[::-1, k]] = np.arange(len(mesh.faces))[::-1]
+    faces = first_face[vertex_ids]
+    if (faces < 0).any():
+        raise ValueError("some vertices are on no face")
+    centroids = mesh.vertices[mesh.faces[faces]].mean(axis=1)
+    points = mesh.vertices[vertex_ids]
+    return np.asarray(points + nudge * (centroids - points))
+
+
+def footprint_radiance(scene: Any, view: View, uv: np.ndarray, diameter_px: np.ndarray, *,
+                       spp: int = 256, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Mean radiance the camera sees over a disc of ``diameter_px`` around each ``uv``.
+
+    The reference for a footprint-filtered sample: ``spp`` camera rays per disc, on a Vogel
+    spiral (evenly spread, deterministic), each traced by Mitsuba with one path sample.
+
+    Returns
+    -------
+    mean, stderr : ndarray of shape (k, 3)
+    """
+    k = len(uv)
+    golden = math.pi * (3 - math.sqrt(5))
+    idx = np.arange(spp)
+    r = np.sqrt((idx + 0.5) / spp)
+    offsets = 0.5 * np.stack([r * np.cos(golden * idx), r * np.sin(golden * idx)], axis=1)
+    pix = uv[:, None, :] + offsets[None, :, :] * np.asarray(diameter_px)[:, None, None]
+    rays = view.camera.cam_from_img(pix.reshape(-1, 2))
+    dirs = np.concatenate([rays, np.ones((len(rays), 1))], axis=1) @ view.cam_from_world[:, :3]
+    origins = np.broadcast_to(view.centre, dirs.shape)
+    value, _ = trace_radiance(scene, origins, origins + dirs, spp=1, seed=seed)
+    value = value.reshape(k, spp, 3)
+    return value.mean(axis=1), value.std(axis=1) / math.sqrt(max(spp - 1, 1))
+
+
+def trace_hits(scene: Any, origins: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """Distance along each ray from ``origins`` towards ``targets`` to the first hit (inf: none)."""
+    mi = _mitsuba()
+    dirs = np.asarray(targets, dtype=np.float64) - origins
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    ray = mi.Ray3f(o=mi.Point3f(*(np.asarray(origins, np.float32).T)),
+                   d=mi.Vector3f(*(dirs.astype(np.float32).T)))
+    si = scene.ray_intersect(ray)
+    t = np.asarray(si.t, dtype=np.float64)
+    return np.where(np.asarray(si.is_valid()), t, np.inf)
 
 
 # --------------------------------------------------------------------------------------------

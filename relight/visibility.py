@@ -43,15 +43,18 @@ def _is_int(value: object) -> bool:
 
 
 def _check_resolution(resolution: object) -> int:
-    if not _is_int(resolution) or resolution < 2 or (resolution & (resolution - 1)) != 0:  # type: ignore[operator]
-        raise ValueError(f"{resolution=} but expected a power of two >= 2 (2, 4, 8, 16, 32, ...)")
-    return int(resolution)  # type: ignore[arg-type]
+    if isinstance(resolution, int | np.integer) and not isinstance(resolution, bool):
+        n = int(resolution)
+        if n >= 2 and (n & (n - 1)) == 0:
+            return n
+    raise ValueError(f"{resolution=} but expected a power of two >= 2 (2, 4, 8, 16, 32, ...)")
 
 
 def _check_supersample(supersample: object) -> int:
-    if not _is_int(supersample) or supersample < 1:  # type: ignore[operator]
-        raise ValueError(f"{supersample=} but expected an int >= 1")
-    return int(supersample)  # type: ignore[arg-type]
+    if isinstance(supersample, int | np.integer) and not isinstance(supersample, bool):
+        if supersample >= 1:
+            return int(supersample)
+    raise ValueError(f"{supersample=} but expected an int >= 1")
 
 
 @dataclass(kw_only=True)
@@ -354,7 +357,8 @@ def compute_visibility(
 
     References
     ----------
-    Haber et al., "Relighting Objects from Image Collections", CVPR 2009, section 4.
+    Haber et al., "Relighting Objects from Image Collections", CVPR 2009, sections 3-4.1;
+    ALGORITHMS.md section 5.1.
     """
     if options is None:
         options = VisibilityOptions()

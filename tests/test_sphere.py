@@ -173,7 +173,7 @@ class TestOctEncodeDecode:
         np.testing.assert_allclose(np.linalg.norm(w, axis=-1), 1.0, atol=1e-15)
 
     def test_degenerate_gives_nan(self) -> None:
-        st = sphere.oct_encode([[0.0, 0.0, 0.0], [np.nan, 0.0, 1.0], [np.inf, 0.0, 0.0]])
+        st = sphere.oct_encode([[0, 0, 0], [np.nan, 0, 1], [np.inf, 0, 0], [1e308, 1e308, 0]])
         assert np.all(np.isnan(st))
         w = sphere.oct_decode([[1.5, 0.0], [0.0, -1.01], [np.nan, 0.0]])
         assert np.all(np.isnan(w))
@@ -201,9 +201,7 @@ class TestHemioctEncodeDecode:
     def test_round_trip_from_square(self) -> None:
         rng = np.random.default_rng(0)
         st = rng.uniform(-1.0, 1.0, size=(5000, 2))
-        np.testing.assert_allclose(
-            sphere.hemioct_encode(sphere.hemioct_decode(st)), st, atol=1e-14
-        )
+        np.testing.assert_allclose(sphere.hemioct_encode(sphere.hemioct_decode(st)), st, atol=1e-14)
 
     def test_known_values(self) -> None:
         dirs = [[0, 0, 1], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [1, 1, 0]]
@@ -419,12 +417,12 @@ class TestOctWrapIndex:
         k = np.arange(n)
         i, j = sphere.oct_wrap_index(np.full(n, n), k, n)  # right of s = 1
         np.testing.assert_array_equal(
-            np.stack(sphere.st_to_texel(np.stack([2.0 - (1.0 + 1.0 / n), -c], -1), n)),
+            np.stack(sphere.st_to_texel(np.stack([np.full(n, 2.0 - (1.0 + 1.0 / n)), -c], -1), n)),
             np.stack([i, j]),
         )
         i, j = sphere.oct_wrap_index(k, np.full(n, -1), n)  # below t = -1
         np.testing.assert_array_equal(
-            np.stack(sphere.st_to_texel(np.stack([-c, -2.0 + (1.0 + 1.0 / n)], -1), n)),
+            np.stack(sphere.st_to_texel(np.stack([-c, np.full(n, -2.0 + (1.0 + 1.0 / n))], -1), n)),
             np.stack([i, j]),
         )
 
@@ -668,7 +666,7 @@ class TestLatlongOctConversion:
         for n in (16, 32, 64):
             back = sphere.oct_to_latlong(sphere.latlong_to_oct(img, n), h, w)
             rms[n] = math.sqrt(np.sum(weights * (back - img) ** 2) / (3 * FOUR_PI))
-        # Measured: 8.1e-3, 2.4e-3, 7.3e-4 (the map's RMS is about 1.5).
+        # Measured: 8.1e-3, 2.4e-3, 7.3e-4 (the map RMS is about 1.4).
         assert rms[64] < 2e-3
         assert rms[16] > rms[32] > rms[64]
         assert rms[16] / rms[64] > 5.0
@@ -744,7 +742,9 @@ class TestLocalFrames:
         np.testing.assert_allclose(
             sphere.to_local(frames, sphere.to_world(frames, vecs)), vecs, atol=1e-14
         )
-        np.testing.assert_allclose(sphere.to_local(frames, vecs), np.einsum("kij,kj->ki", frames, vecs))
+        np.testing.assert_allclose(
+            sphere.to_local(frames, vecs), np.einsum("kij,kj->ki", frames, vecs)
+        )
 
     def test_errors(self) -> None:
         with pytest.raises(ValueError, match=r"normals.shape=\(4,\) but expected \(n, 3\)"):

@@ -152,7 +152,7 @@ def geometry_files(wildcards):
 
 def per_photo_samples(wildcards):
     base = sdir(wildcards.scene)
-    return [f"{base}/samples/{stem}.npz" for stem in photo_stems(wildcards)]
+    return [f"{base}/samples/per_photo/{stem}.npz" for stem in photo_stems(wildcards)]
 
 
 def synthetic_options(wildcards):

@@ -7,7 +7,7 @@ rule samples_photo:
         image=f"{RESULTS}/{{scene}}/images/{{photo}}.exr",
         mask=f"{RESULTS}/{{scene}}/images/{{photo}}.mask.png",
     output:
-        samples=f"{RESULTS}/{{scene}}/samples/{{photo}}.npz",
+        samples=f"{RESULTS}/{{scene}}/samples/per_photo/{{photo}}.npz",
     params:
         options=config["samples"],
     log:

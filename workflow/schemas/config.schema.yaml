@@ -98,3 +98,11 @@ properties:
         minimum: 0
         description: Vertices projecting closer than this to the image border get no sample.
         default: 2.0
+      min_valid_fraction:
+        type: number
+        exclusiveMinimum: 0
+        maximum: 1
+        description: >
+          A sample whose footprint has less than this fraction of valid pixels (not overexposed,
+          invalid or outside the mask) gets zero confidence; its colour averages the valid ones.
+        default: 0.98
