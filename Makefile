@@ -40,7 +40,12 @@ lint: setup
 	$(BIN)/ruff check relight tests workflow bench
 	$(BIN)/ruff format --check relight tests workflow bench
 	$(BIN)/mypy
-	$(BIN)/snakemake --lint --config scene=demo
+	@# Snakemake's linter, less its advice to give each rule a conda env or container: the
+	@# workflow runs in the pinned virtualenv that `make setup` builds.
+	@$(BIN)/snakemake --lint --config scene=demo > .snakemake-lint.txt 2>&1 || true; \
+	if grep -E '^\s+\* ' .snakemake-lint.txt | grep -v 'Specify a conda environment or container'; then \
+	  cat .snakemake-lint.txt; rm -f .snakemake-lint.txt; exit 1; fi; rm -f .snakemake-lint.txt; \
+	echo "snakemake --lint: clean (conda/container advice aside)"
 
 test: setup lint
 	$(BIN)/pytest -n 2 --dist loadgroup -q

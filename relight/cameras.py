@@ -135,8 +135,12 @@ def read_colmap_model(path: str | Path) -> list[View]:
             continue
         matrix = np.asarray(image.cam_from_world().matrix(), dtype=np.float64)
         cam = image.camera  # owned by ``rec``: copy it so it outlives the reconstruction
-        camera = pycolmap.Camera(model=cam.model, width=cam.width, height=cam.height,
-                                 params=np.array(cam.params, dtype=np.float64).tolist())
+        camera = pycolmap.Camera(
+            model=cam.model,
+            width=cam.width,
+            height=cam.height,
+            params=np.array(cam.params, dtype=np.float64).tolist(),
+        )
         views.append(View(name=image.name, camera=camera, cam_from_world=matrix))
     if not views:
         raise CameraError(f"{path}: the COLMAP model has no registered image")
@@ -175,7 +179,9 @@ def write_colmap_text(path: str | Path, views: list[View]) -> None:
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
     cam_lines = ["# Camera list: CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]"]
-    img_lines = ["# Image list: IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME, then POINTS2D"]
+    img_lines = [
+        "# Image list: IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME, then POINTS2D"
+    ]
     for idx, view in enumerate(views, start=1):
         cam = view.camera
         params = " ".join(repr(float(p)) for p in cam.params)

@@ -18,9 +18,13 @@ __all__ = ["import_given_geometry"]
 log = logging.getLogger(__name__)
 
 
-def import_given_geometry(mesh_path: str | Path, cameras_dir: str | Path,
-                          out_mesh: str | Path, out_cameras: str | Path,
-                          out_report: str | Path) -> dict[str, Any]:
+def import_given_geometry(
+    mesh_path: str | Path,
+    cameras_dir: str | Path,
+    out_mesh: str | Path,
+    out_cameras: str | Path,
+    out_report: str | Path,
+) -> dict[str, Any]:
     """Validate a mesh and a camera model and write the copies every later stage reads.
 
     The mesh keeps its vertex order; degenerate faces are dropped; normals are taken from the
@@ -32,8 +36,11 @@ def import_given_geometry(mesh_path: str | Path, cameras_dir: str | Path,
     lo, hi = mesh.vertices.min(0), mesh.vertices.max(0)
     inside = np.all((centres > lo) & (centres < hi), axis=1)
     if inside.any():
-        log.warning("%d camera centres lie inside the mesh's bounding box; check that mesh and "
-                    "cameras share a world frame", inside.sum())
+        log.warning(
+            "%d camera centres lie inside the mesh's bounding box; check that mesh and "
+            "cameras share a world frame",
+            inside.sum(),
+        )
     save_mesh_ply(out_mesh, mesh)
     write_colmap_text(out_cameras, views)
     report = {
@@ -47,6 +54,7 @@ def import_given_geometry(mesh_path: str | Path, cameras_dir: str | Path,
     }
     with atomic_path(Path(out_report)) as tmp:
         Path(tmp).write_text(json.dumps(report, indent=2) + "\n")
-    log.info("geometry: %d vertices, %d faces, %d cameras", mesh.n_vertices, len(mesh.faces),
-             len(views))
+    log.info(
+        "geometry: %d vertices, %d faces, %d cameras", mesh.n_vertices, len(mesh.faces), len(views)
+    )
     return report

@@ -559,8 +559,11 @@ def _orient(arr: np.ndarray, orientation: int) -> np.ndarray:
 
 
 def _decode_hdr(file: Path, max_pixels: int) -> _Decoded:
-    with open(file, "rb") as fh:
-        head = fh.read(_HDR_HEADER_BYTES)
+    try:
+        with open(file, "rb") as fh:
+            head = fh.read(_HDR_HEADER_BYTES)
+    except OSError as exc:
+        raise ImageError(f"{file}: cannot read: {exc.strerror or exc}") from exc
     width, height = _hdr_size(file, head)
     _check_size(file, width, height, max_pixels)
     # IMREAD_UNCHANGED is -1, all bits set: OR-ing IMREAD_ANYDEPTH into it changes nothing.

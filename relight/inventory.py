@@ -26,9 +26,14 @@ class InventoryError(ValueError):
     """The photo set cannot be used; the message names the file."""
 
 
-def build_inventory(photos_dir: str | Path, *, masks_dir: str | Path | None = None,
-                    cameras_dir: str | Path | None = None, on_unreadable: str = "skip",
-                    encoding: str = "srgb") -> dict[str, Any]:
+def build_inventory(
+    photos_dir: str | Path,
+    *,
+    masks_dir: str | Path | None = None,
+    cameras_dir: str | Path | None = None,
+    on_unreadable: str = "skip",
+    encoding: str = "srgb",
+) -> dict[str, Any]:
     """Check every photo of a folder and list those usable.
 
     Parameters
@@ -62,8 +67,10 @@ def build_inventory(photos_dir: str | Path, *, masks_dir: str | Path | None = No
         stems = {f.stem for f in files}
         for m in sorted(p for p in masks.iterdir() if p.is_file() and not p.name.startswith(".")):
             if m.stem not in stems:
-                raise InventoryError(f"{m}: mask matches no photo in {photos_dir} "
-                                     "(masks must have the photos' names)")
+                raise InventoryError(
+                    f"{m}: mask matches no photo in {photos_dir} "
+                    "(masks must have the photos' names)"
+                )
         for f in files:
             if find_mask(masks, f) is None:
                 raise InventoryError(f"{f}: no mask named {f.stem}.* in {masks}")
@@ -86,22 +93,33 @@ def build_inventory(photos_dir: str | Path, *, masks_dir: str | Path | None = No
             skipped.append({"path": str(f), "reason": str(err)})
             continue
         if photo.is_float and encoding == "srgb":
-            raise InventoryError(f"{f}: an HDR/EXR photo is linear, but the scene says "
-                                 "encoding: srgb (set encoding: linear)")
+            raise InventoryError(
+                f"{f}: an HDR/EXR photo is linear, but the scene says "
+                "encoding: srgb (set encoding: linear)"
+            )
         h, w = photo.pixels.shape[:2]
         mask_path = find_mask(masks, f) if masks is not None else None
         if mask_path is not None:
             read_mask(mask_path, (h, w))  # raises naming the file on a size mismatch
-        photos.append({"name": f.name, "stem": f.stem, "path": str(f.resolve()),
-                       "mask": str(mask_path.resolve()) if mask_path else None,
-                       "width": w, "height": h})
+        photos.append(
+            {
+                "name": f.name,
+                "stem": f.stem,
+                "path": str(f.resolve()),
+                "mask": str(mask_path.resolve()) if mask_path else None,
+                "width": w,
+                "height": h,
+            }
+        )
     if cameras is not None:
         missing = sorted(cameras - {f.name for f in files})
         for name in missing:
             log.warning("camera %s has no photo in %s", name, photos_dir)
     if not photos:
-        raise InventoryError(f"{photos_dir}: none of the {len(files)} photos is usable "
-                             f"(first problem: {skipped[0]['reason'] if skipped else '?'})")
+        raise InventoryError(
+            f"{photos_dir}: none of the {len(files)} photos is usable "
+            f"(first problem: {skipped[0]['reason'] if skipped else '?'})"
+        )
     log.info("%d photos usable, %d skipped", len(photos), len(skipped))
     return {"photos": photos, "skipped": skipped, "photos_dir": str(photos_dir.resolve())}
 

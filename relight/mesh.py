@@ -139,15 +139,18 @@ def make_mesh(
     if vertices.ndim != 2 or vertices.shape[1] != 3 or len(vertices) < 3:
         raise MeshError(f"{source}: vertices have shape {vertices.shape} but expected (n >= 3, 3)")
     if not np.isfinite(vertices).all():
-        raise MeshError(f"{source}: {int((~np.isfinite(vertices)).any(1).sum())} vertices "
-                        "have NaN or infinite coordinates")
+        raise MeshError(
+            f"{source}: {int((~np.isfinite(vertices)).any(1).sum())} vertices "
+            "have NaN or infinite coordinates"
+        )
     faces = _clean_faces(vertices, np.asarray(faces, dtype=np.int64), source)
     computed, valid = vertex_normals(vertices, faces)
     if normals is not None:
         normals = np.asarray(normals, dtype=np.float64)
         if normals.shape != vertices.shape:
-            raise MeshError(f"{source}: normals have shape {normals.shape}, "
-                            f"vertices {vertices.shape}")
+            raise MeshError(
+                f"{source}: normals have shape {normals.shape}, vertices {vertices.shape}"
+            )
         length = np.linalg.norm(normals, axis=1)
         good = np.isfinite(length) & (length > 1e-6)
         normals = np.where(good[:, None], normals / np.where(good, length, 1)[:, None], computed)
@@ -157,8 +160,7 @@ def make_mesh(
     used = np.zeros(len(vertices), dtype=bool)
     used[faces.ravel()] = True
     if (~used).any():
-        log.warning("%s: %d vertices are on no face and will get no result", source,
-                    (~used).sum())
+        log.warning("%s: %d vertices are on no face and will get no result", source, (~used).sum())
     return Mesh(vertices, faces, normals, valid & used, dict(attributes or {}))
 
 
@@ -218,8 +220,11 @@ def save_mesh_ply(path: str | Path, mesh: Mesh, colors: np.ndarray | None = None
     header = ["ply", "format binary_little_endian 1.0", f"element vertex {n}"]
     ply_type = {"<f4": "float", "u1": "uchar"}
     header += [f"property {ply_type[t]} {k}" for k, t in names]
-    header += [f"element face {len(mesh.faces)}", "property list uchar int vertex_indices",
-               "end_header"]
+    header += [
+        f"element face {len(mesh.faces)}",
+        "property list uchar int vertex_indices",
+        "end_header",
+    ]
     with atomic_path(path) as tmp, open(tmp, "wb") as fh:
         fh.write(("\n".join(header) + "\n").encode("ascii"))
         fh.write(vert.tobytes())

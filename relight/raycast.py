@@ -8,8 +8,9 @@ threads use separate cores.
 
 Self-intersection
 -----------------
-A ray that starts exactly on the surface may hit the triangle it starts on (or a neighbour) at
-t ~ 0 because of rounding; Embree works in float32, so this happens often. Callers that cast
+A ray that starts exactly on the surface hits the triangle it starts on (or a neighbour) at
+t ~ 0: Embree's interval is closed at t = 0 and it works in float32 (with no offset, every ray
+from a vertex of a plane counts as blocked, see ``tests/test_visibility.py``). Callers that cast
 rays *from* the surface (visibility, shadow tests) must move the origin off the surface, by
 ``offset`` along the surface normal, with ``offset`` a small fraction of the scene size (the
 visibility stage uses 1e-4 of the bounding-box diagonal). A positive ``tnear`` alone is not
@@ -20,8 +21,9 @@ Notes
 Embree's scenes are built in float32; inputs in float64 are converted, so positions and
 distances carry a relative error of about 1e-7 of the scene's coordinates. The scene is built
 in Embree's robust (watertight) mode by default: in the fast mode about 8 % of the rays aimed
-exactly at a shared edge of a closed mesh pass through it (measured on an icosphere), in
-robust mode none do, at about 20 % more time per ray.
+exactly at a shared edge of a closed mesh, and 16 % of those aimed at a vertex, pass through it
+(measured on an icosphere); in robust mode none and 0.3 % do, at about 20 % more time per ray.
+Rays in generic directions leak in neither mode.
 """
 
 from __future__ import annotations
@@ -160,7 +162,7 @@ class RayCaster:
         self.chunk_size: int = int(chunk_size)
         self.robust: bool = bool(robust)
         self._scene = rtcs.EmbreeScene(robust=self.robust)
-        # embreex copies the buffers into Embree's own; the mesh object must stay alive.
+        # embreex copies the buffers into Embree's own; the geometry object is kept anyway.
         self._mesh = TriangleMesh(
             self._scene,
             np.ascontiguousarray(vertices, dtype=np.float32),

@@ -21,6 +21,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -118,8 +119,9 @@ class PhotoSamples:
             return str(data["photo"]), cls(**fields)
 
 
-def mip_pyramid(image: np.ndarray, valid: np.ndarray, levels: int
-                ) -> tuple[list[np.ndarray], list[np.ndarray]]:
+def mip_pyramid(
+    image: np.ndarray, valid: np.ndarray, levels: int
+) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """A box-filter pyramid of the valid pixels.
 
     Parameters
@@ -160,8 +162,9 @@ def mip_pyramid(image: np.ndarray, valid: np.ndarray, levels: int
     return weighted, weight
 
 
-def _bilinear_taps(level_shape: tuple[int, int], x: np.ndarray, y: np.ndarray
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _bilinear_taps(
+    level_shape: tuple[int, int], x: np.ndarray, y: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     h, w = level_shape
     x0 = np.floor(x).astype(np.int64)
     y0 = np.floor(y).astype(np.int64)
@@ -173,9 +176,9 @@ def _bilinear_taps(level_shape: tuple[int, int], x: np.ndarray, y: np.ndarray
     return ys, xs, wts, np.ones_like(fx)
 
 
-def sample_pyramid(pyramid: tuple[list[np.ndarray], list[np.ndarray]],
-                   uv: np.ndarray, diameter_px: np.ndarray
-                   ) -> tuple[np.ndarray, np.ndarray]:
+def sample_pyramid(
+    pyramid: tuple[list[np.ndarray], list[np.ndarray]], uv: np.ndarray, diameter_px: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Trilinear look-up of the valid-pixel mean over a footprint.
 
     Parameters
@@ -218,8 +221,9 @@ def sample_pyramid(pyramid: tuple[list[np.ndarray], list[np.ndarray]],
     return rgb.astype(np.float32), np.clip(acc_w, 0.0, 1.0)
 
 
-def _footprint_px(view: View, points: np.ndarray, dirs_to_cam: np.ndarray,
-                  radius: np.ndarray) -> np.ndarray:
+def _footprint_px(
+    view: View, points: np.ndarray, dirs_to_cam: np.ndarray, radius: np.ndarray
+) -> np.ndarray:
     """Projected diameter of discs of ``radius`` facing the camera, any camera model."""
     helper = np.where(np.abs(dirs_to_cam[:, 2:3]) < 0.9, [[0.0, 0.0, 1.0]], [[1.0, 0.0, 0.0]])
     side = np.cross(dirs_to_cam, helper)
@@ -229,9 +233,15 @@ def _footprint_px(view: View, points: np.ndarray, dirs_to_cam: np.ndarray,
     return np.asarray(2.0 * np.linalg.norm(uv1 - uv0, axis=1))
 
 
-def sample_photo(mesh: Mesh, view: View, image: np.ndarray, valid: np.ndarray,
-                 caster: RayCaster, options: SampleOptions,
-                 areas: np.ndarray | None = None) -> PhotoSamples:
+def sample_photo(
+    mesh: Mesh,
+    view: View,
+    image: np.ndarray,
+    valid: np.ndarray,
+    caster: RayCaster,
+    options: SampleOptions,
+    areas: np.ndarray | None = None,
+) -> PhotoSamples:
     """Sample one photo at every vertex that sees it.
 
     Parameters
@@ -282,8 +292,13 @@ def sample_photo(mesh: Mesh, view: View, image: np.ndarray, valid: np.ndarray,
     cam_origins = np.broadcast_to(view.centre, (len(sel), 3))
     blocked |= caster.occluded(cam_origins, -dirs[sel], tfar=np.maximum(dist[sel] - 2 * offset, 0))
     sel = sel[~blocked]
-    log.info("%s: %d vertices in frame and facing, %d of them occluded, %d sampled",
-             view.name, keep.sum(), blocked.sum(), len(sel))
+    log.info(
+        "%s: %d vertices in frame and facing, %d of them occluded, %d sampled",
+        view.name,
+        keep.sum(),
+        blocked.sum(),
+        len(sel),
+    )
 
     radius = options.footprint_scale * np.sqrt(areas[idx[sel]] / np.pi)
     diameter = _footprint_px(view, points[sel], dirs[sel], radius)
@@ -327,10 +342,14 @@ def gather(paths: list[str | Path], out: str | Path) -> dict[str, int]:
         merged = {k: np.concatenate([getattr(s, k) for s in parts]) for k in fields}
     else:
         merged = {k: np.zeros((0,)) for k in fields}
-    photo = np.concatenate([np.full(len(s.vertex), i, dtype=np.int16)
-                            for i, s in enumerate(parts)]) if parts else np.zeros(0, np.int16)
+    photo = (
+        np.concatenate([np.full(len(s.vertex), i, dtype=np.int16) for i, s in enumerate(parts)])
+        if parts
+        else np.zeros(0, np.int16)
+    )
     with atomic_path(Path(out)) as tmp, open(tmp, "wb") as fh:
-        np.savez_compressed(fh, photo_names=np.array(names), photo=photo, **merged)
+        arrays: dict[str, Any] = {"photo_names": np.array(names), "photo": photo, **merged}
+        np.savez_compressed(fh, **arrays)
     return {n: len(s.vertex) for n, s in zip(names, parts, strict=True)}
 
 

@@ -172,9 +172,11 @@ def load_scene(path: str | Path, schema: dict[str, Any]) -> Scene:
     if synthetic:
         clash = [k for k in ("photos", "masks", "geometry", "encoding") if k in raw]
         if clash:
-            raise SceneError(f"{path}: keys {clash} cannot be combined with synthetic: "
-                             "a synthetic scene's photos, masks and geometry come from the "
-                             "generator")
+            raise SceneError(
+                f"{path}: keys {clash} cannot be combined with synthetic: "
+                "a synthetic scene's photos, masks and geometry come from the "
+                "generator"
+            )
     else:
         if "photos" not in raw:
             raise SceneError(f"{path}: key photos is required (the folder of photos)")
@@ -182,8 +184,10 @@ def load_scene(path: str | Path, schema: dict[str, Any]) -> Scene:
         if geometry["source"] == "given":
             missing = [k for k in ("mesh", "cameras") if not geometry.get(k)]
             if missing:
-                raise SceneError(f"{path}: geometry source 'given' needs key(s) "
-                                 f"{', '.join('geometry/' + m for m in missing)}")
+                raise SceneError(
+                    f"{path}: geometry source 'given' needs key(s) "
+                    f"{', '.join('geometry/' + m for m in missing)}"
+                )
     scene = Scene(name=name, path=path.resolve(), data=data)
     if not synthetic:
         photos = scene.resolve(data["photos"])
@@ -197,20 +201,24 @@ def load_scene(path: str | Path, schema: dict[str, Any]) -> Scene:
 
 def list_photos(folder: Path) -> list[Path]:
     """Photo files in a folder (not recursive), sorted by name; an error if two share a stem."""
-    files = sorted(p for p in folder.iterdir()
-                   if p.is_file() and p.suffix.lower() in PHOTO_SUFFIXES
-                   and not p.name.startswith("."))
+    files = sorted(
+        p
+        for p in folder.iterdir()
+        if p.is_file() and p.suffix.lower() in PHOTO_SUFFIXES and not p.name.startswith(".")
+    )
     stems: dict[str, Path] = {}
     for f in files:
         if f.stem in stems:
-            raise SceneError(f"{folder}: photos {stems[f.stem].name} and {f.name} share the name "
-                             f"{f.stem!r}; results are named by it, rename one")
+            raise SceneError(
+                f"{folder}: photos {stems[f.stem].name} and {f.name} share the name "
+                f"{f.stem!r}; results are named by it, rename one"
+            )
         stems[f.stem] = f
     return files
 
 
 def find_mask(masks: Path, photo: Path) -> Path | None:
-    """The mask file for a photo: same stem, any image suffix (``a.jpg`` -> ``a.png`` or ``a.jpg``)."""
+    """The mask of a photo: the same stem, any image suffix (``a.jpg`` -> ``a.png``, ``a.jpg``)."""
     for p in sorted(masks.glob(glob_escape(photo.stem) + ".*")):
         if p.suffix.lower() in PHOTO_SUFFIXES and p.stem == photo.stem:
             return p

@@ -33,11 +33,12 @@ __all__ = [
     "BSDF_NAME",
     "MaterialSpec",
     "SyntheticOptions",
+    "footprint_radiance",
     "generate_scene",
+    "mitsuba_envmap_bitmap",
     "mitsuba_scene",
     "procedural_mesh",
     "sky_envmap",
-    "footprint_radiance",
     "trace_hits",
     "trace_radiance",
     "vertex_targets",
@@ -128,8 +129,9 @@ class SyntheticOptions:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        self.materials = [m if isinstance(m, MaterialSpec) else MaterialSpec(**m)
-                          for m in self.materials]
+        self.materials = [
+            m if isinstance(m, MaterialSpec) else MaterialSpec(**m) for m in self.materials
+        ]
         self.elevation_deg = (float(self.elevation_deg[0]), float(self.elevation_deg[1]))
         if self.format not in ("png", "exr"):
             raise ValueError(f"{self.format=} but expected one of 'png', 'exr'")
@@ -149,8 +151,10 @@ class SyntheticOptions:
         n_lobes = len(self.lobe_exponents)
         for k, mat in enumerate(self.materials):
             if len(mat.lobes) != n_lobes:
-                raise ValueError(f"materials[{k}].lobes has {len(mat.lobes)} weights "
-                                 f"but lobe_exponents has {n_lobes}")
+                raise ValueError(
+                    f"materials[{k}].lobes has {len(mat.lobes)} weights "
+                    f"but lobe_exponents has {n_lobes}"
+                )
             if min(mat.colour) < 0 or max(mat.colour) > 1 or min(mat.lobes, default=0) < 0:
                 raise ValueError(f"materials[{k}] has a colour outside [0, 1] or a negative lobe")
         if not 0 <= self.texture_contrast < 1:
@@ -177,8 +181,9 @@ def _icosphere(subdivisions: int) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(ico.vertices, dtype=np.float64), np.asarray(ico.faces, dtype=np.int64)
 
 
-def _cosine_noise(points: np.ndarray, wavelength: float, rng: np.random.Generator,
-                  n_waves: int = 24) -> np.ndarray:
+def _cosine_noise(
+    points: np.ndarray, wavelength: float, rng: np.random.Generator, n_waves: int = 24
+) -> np.ndarray:
     """Band-limited smooth noise in roughly [-1, 1]: a sum of random plane waves."""
     dirs = rng.normal(size=(n_waves, 3))
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
@@ -263,17 +268,33 @@ def _cameras(options: SyntheticOptions, rng: np.random.Generator) -> list[View]:
         # stratified elevations, shuffled by the golden ratio so neighbours differ
         frac = ((k * 0.618034) % 1.0 + rng.uniform(-0.1, 0.1)) % 1.0
         elevation = lo + (hi - lo) * frac
-        centre = distance * np.array([math.cos(elevation) * math.cos(azimuth),
-                                      math.cos(elevation) * math.sin(azimuth),
-                                      math.sin(elevation)])
+        centre = distance * np.array(
+            [
+                math.cos(elevation) * math.cos(azimuth),
+                math.cos(elevation) * math.sin(azimuth),
+                math.sin(elevation),
+            ]
+        )
         target = rng.normal(scale=0.05, size=3)
-        views.append(pinhole_view(name, width=options.width, height=options.height,
-                                  focal=focal, cam_from_world=_look_at(centre, target)))
+        views.append(
+            pinhole_view(
+                name,
+                width=options.width,
+                height=options.height,
+                focal=focal,
+                cam_from_world=_look_at(centre, target),
+            )
+        )
     return views
 
 
-def sky_envmap(height: int, sun_direction: np.ndarray, *, sun_radius_deg: float = 3.0,
-               sun_radiance: float = 400.0) -> np.ndarray:
+def sky_envmap(
+    height: int,
+    sun_direction: np.ndarray,
+    *,
+    sun_radius_deg: float = 3.0,
+    sun_radiance: float = 400.0,
+) -> np.ndarray:
     """A simple sky with a sun, lat-long (height, 2 height, 3) in the project's convention.
 
     Blue sky brightening towards the horizon, a grey-brown ground, and a sun disc with a
@@ -307,8 +328,9 @@ def _rotate_envmap_z(env: np.ndarray, azimuth: float, height: int) -> np.ndarray
     return cv2.resize(looked_up.astype(np.float32), (2 * h, h), interpolation=cv2.INTER_AREA)
 
 
-def _envmaps(options: SyntheticOptions, base: Path, rng: np.random.Generator
-             ) -> list[tuple[np.ndarray, dict[str, Any]]]:
+def _envmaps(
+    options: SyntheticOptions, base: Path, rng: np.random.Generator
+) -> list[tuple[np.ndarray, dict[str, Any]]]:
     probes = []
     for entry in options.envmaps:
         path = Path(entry) if Path(entry).is_absolute() else base / entry
@@ -325,8 +347,13 @@ def _envmaps(options: SyntheticOptions, base: Path, rng: np.random.Generator
             info: dict[str, Any] = {"probe": path.name, "azimuth_rad": azimuth}
         else:
             elevation = float(rng.uniform(math.radians(15), math.radians(70)))
-            sun = np.array([math.cos(elevation) * math.cos(azimuth),
-                            math.cos(elevation) * math.sin(azimuth), math.sin(elevation)])
+            sun = np.array(
+                [
+                    math.cos(elevation) * math.cos(azimuth),
+                    math.cos(elevation) * math.sin(azimuth),
+                    math.sin(elevation),
+                ]
+            )
             env = sky_envmap(options.envmap_height, sun)
             info = {"probe": "sky", "sun_direction": sun.tolist()}
         out.append((env, info))
@@ -364,7 +391,7 @@ def _register_bsdf(mi: Any) -> None:
         return
     import drjit as dr
 
-    class LafortuneBSDF(mi.BSDF):  # type: ignore[misc,name-defined]
+    class LafortuneBSDF(mi.BSDF):
         """f = albedo / pi + sum_b w_b (N_b + 2) / (2 pi) max(0, wi . r)^N_b.
 
         r is the mirror direction of the view. Albedo and weights are mesh attributes
@@ -373,7 +400,7 @@ def _register_bsdf(mi: Any) -> None:
 
         def __init__(self, props: Any) -> None:
             mi.BSDF.__init__(self, props)
-            text = props["exponents"] if props.has_property("exponents") else ""
+            text = props["exponents"] if "exponents" in props else ""
             self.exps = [float(x) for x in str(text).split(",") if x.strip()]
             flags = mi.BSDFFlags.DiffuseReflection | mi.BSDFFlags.FrontSide
             if self.exps:
@@ -383,8 +410,10 @@ def _register_bsdf(mi: Any) -> None:
 
         def _params(self, si: Any, active: Any) -> tuple[Any, list[Any]]:
             albedo = si.shape.eval_attribute_3("vertex_albedo", si, active)
-            weights = [si.shape.eval_attribute_1(f"vertex_lobe{b}", si, active)
-                       for b in range(len(self.exps))]
+            weights = [
+                si.shape.eval_attribute_1(f"vertex_lobe{b}", si, active)
+                for b in range(len(self.exps))
+            ]
             return albedo, weights
 
         @staticmethod
@@ -416,8 +445,7 @@ def _register_bsdf(mi: Any) -> None:
         def pdf(self, ctx: Any, si: Any, wo: Any, active: Any = True) -> Any:
             return self.eval_pdf(ctx, si, wo, active)[1]
 
-        def sample(self, ctx: Any, si: Any, sample1: Any, sample2: Any,
-                   active: Any = True) -> Any:
+        def sample(self, ctx: Any, si: Any, sample1: Any, sample2: Any, active: Any = True) -> Any:
             albedo, weights = self._params(si, active)
             p_diffuse, p_lobes = self._probs(albedo, weights)
             wo = mi.warp.square_to_cosine_hemisphere(sample2)
@@ -429,7 +457,8 @@ def _register_bsdf(mi: Any) -> None:
                 sin_t = dr.safe_sqrt(1 - cos_t * cos_t)
                 phi = 2 * math.pi * sample2.y
                 lobe_dir = frame.to_world(
-                    mi.Vector3f(sin_t * dr.cos(phi), sin_t * dr.sin(phi), cos_t))
+                    mi.Vector3f(sin_t * dr.cos(phi), sin_t * dr.sin(phi), cos_t)
+                )
                 pick = (sample1 >= edge) & (sample1 < edge + p_lobes[b])
                 wo = dr.select(pick, lobe_dir, wo)
                 edge = edge + p_lobes[b]
@@ -474,6 +503,27 @@ def mitsuba_envmap_to_world() -> np.ndarray:
     return local_from_world.T
 
 
+def mitsuba_envmap_bitmap(envmap: np.ndarray, upsample: int = 4) -> np.ndarray:
+    """Resample a lat-long map of ours into the layout Mitsuba's ``envmap`` interpolates.
+
+    Mitsuba puts column i at azimuth 2 pi (i + 0.5) / W (pixel centres, like us) but row j at
+    polar angle pi j / (H - 1) (rows from pole to pole inclusive), where ours are at
+    pi (j + 0.5) / H. Handing it our pixels unchanged shifts the map by up to half a row
+    (measured on a random map in [0.5, 2]: errors up to 0.53). So we evaluate our map, bilinearly,
+    at Mitsuba's sample directions, ``upsample`` times finer so that its bilinear look-up then
+    reproduces ours to second order.
+    """
+    h = envmap.shape[0] * upsample
+    w = 2 * h
+    theta = np.pi * np.arange(h) / (h - 1)
+    phi = 2 * np.pi * (np.arange(w) + 0.5) / w
+    st, ct = np.sin(theta)[:, None], np.cos(theta)[:, None]
+    dirs = np.stack(
+        [st * np.cos(phi)[None, :], st * np.sin(phi)[None, :], np.broadcast_to(ct, (h, w))], axis=-1
+    )
+    return np.asarray(sphere.latlong_bilinear(envmap, dirs), dtype=np.float32)
+
+
 def mitsuba_scene(
     mesh: Mesh,
     albedo: np.ndarray,
@@ -508,8 +558,9 @@ def mitsuba_scene(
     if envmap.ndim != 3 or envmap.shape[1] != 2 * envmap.shape[0] or envmap.shape[2] != 3:
         raise ValueError(f"{envmap.shape=} but expected (h, 2h, 3)")
     props = mi.Properties()
-    props["bsdf"] = mi.load_dict({"type": BSDF_NAME,
-                                  "exponents": ",".join(repr(float(e)) for e in lobe_exponents)})
+    props["bsdf"] = mi.load_dict(
+        {"type": BSDF_NAME, "exponents": ",".join(repr(float(e)) for e in lobe_exponents)}
+    )
     shape = mi.Mesh("object", n, len(mesh.faces), props, has_vertex_normals=True)
     params = mi.traverse(shape)
     params["vertex_positions"] = mi.Float(mesh.vertices.astype(np.float32).ravel())
@@ -518,11 +569,17 @@ def mitsuba_scene(
     params.update()
     shape.add_attribute("vertex_albedo", 3, mi.Float(albedo.astype(np.float32).ravel()))
     for b in range(len(lobe_exponents)):
-        shape.add_attribute(f"vertex_lobe{b}", 1,
-                            mi.Float(lobe_weights[:, b].astype(np.float32).ravel()))
+        shape.add_attribute(
+            f"vertex_lobe{b}", 1, mi.Float(lobe_weights[:, b].astype(np.float32).ravel())
+        )
     if view is None:
-        view = pinhole_view("probe", width=16, height=16, focal=16.0,
-                            cam_from_world=_look_at(np.array([0, -4.0, 0]), np.zeros(3)))
+        view = pinhole_view(
+            "probe",
+            width=16,
+            height=16,
+            focal=16.0,
+            cam_from_world=_look_at(np.array([0, -4.0, 0]), np.zeros(3)),
+        )
     focal = float(view.camera.params[0])
     cx, cy = float(view.camera.params[2]), float(view.camera.params[3])
     sensor = {
@@ -532,18 +589,28 @@ def mitsuba_scene(
         "principal_point_offset_x": (cx - 0.5 * view.width) / view.width,
         "principal_point_offset_y": (cy - 0.5 * view.height) / view.height,
         "to_world": mi.ScalarTransform4f(mitsuba_to_world(view)),
-        "film": {"type": "hdrfilm", "width": view.width, "height": view.height,
-                 "pixel_format": "rgb", "rfilter": {"type": "box"}},
+        "film": {
+            "type": "hdrfilm",
+            "width": view.width,
+            "height": view.height,
+            "pixel_format": "rgb",
+            "rfilter": {"type": "box"},
+        },
         "sampler": {"type": "independent", "sample_count": spp},
     }
-    return mi.load_dict({
-        "type": "scene",
-        "integrator": {"type": "path", "max_depth": max_depth, "hide_emitters": False},
-        "object": shape,
-        "light": {"type": "envmap", "bitmap": mi.Bitmap(envmap.astype(np.float32)),
-                  "to_world": mi.ScalarTransform4f(mitsuba_envmap_to_world())},
-        "sensor": sensor,
-    })
+    return mi.load_dict(
+        {
+            "type": "scene",
+            "integrator": {"type": "path", "max_depth": max_depth, "hide_emitters": False},
+            "object": shape,
+            "light": {
+                "type": "envmap",
+                "bitmap": mi.Bitmap(mitsuba_envmap_bitmap(envmap)),
+                "to_world": mi.ScalarTransform4f(mitsuba_envmap_to_world()),
+            },
+            "sensor": sensor,
+        }
+    )
 
 
 def render(scene: Any, seed: int) -> np.ndarray:
@@ -552,8 +619,9 @@ def render(scene: Any, seed: int) -> np.ndarray:
     return np.asarray(mi.render(scene, seed=seed), dtype=np.float32)[..., :3]
 
 
-def trace_radiance(scene: Any, origins: np.ndarray, targets: np.ndarray, *, spp: int = 256,
-                   seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def trace_radiance(
+    scene: Any, origins: np.ndarray, targets: np.ndarray, *, spp: int = 256, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
     """Radiance arriving at ``origins`` from the surface points along rays towards ``targets``.
 
     This is the "true rendered value" of a surface point seen from a camera centre: Mitsuba's
@@ -610,8 +678,15 @@ def vertex_targets(mesh: Mesh, vertex_ids: np.ndarray, nudge: float = 1e-3) -> n
     return np.asarray(points + nudge * (centroids - points))
 
 
-def footprint_radiance(scene: Any, view: View, uv: np.ndarray, diameter_px: np.ndarray, *,
-                       spp: int = 256, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def footprint_radiance(
+    scene: Any,
+    view: View,
+    uv: np.ndarray,
+    diameter_px: np.ndarray,
+    *,
+    spp: int = 256,
+    seed: int = 0,
+) -> tuple[np.ndarray, np.ndarray]:
     """Mean radiance the camera sees over a disc of ``diameter_px`` around each ``uv``.
 
     The reference for a footprint-filtered sample: ``spp`` camera rays per disc, on a Vogel
@@ -640,8 +715,10 @@ def trace_hits(scene: Any, origins: np.ndarray, targets: np.ndarray) -> np.ndarr
     mi = _mitsuba()
     dirs = np.asarray(targets, dtype=np.float64) - origins
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-    ray = mi.Ray3f(o=mi.Point3f(*(np.asarray(origins, np.float32).T)),
-                   d=mi.Vector3f(*(dirs.astype(np.float32).T)))
+    ray = mi.Ray3f(
+        o=mi.Point3f(*(np.asarray(origins, np.float32).T)),
+        d=mi.Vector3f(*(dirs.astype(np.float32).T)),
+    )
     si = scene.ray_intersect(ray)
     t = np.asarray(si.t, dtype=np.float64)
     return np.where(np.asarray(si.is_valid()), t, np.inf)
@@ -652,16 +729,15 @@ def trace_hits(scene: Any, origins: np.ndarray, targets: np.ndarray) -> np.ndarr
 # --------------------------------------------------------------------------------------------
 
 
-def _coverage_masks(mesh: Mesh, view: View, caster: RayCaster, supersample: int = 4
-                    ) -> np.ndarray:
+def _coverage_masks(mesh: Mesh, view: View, caster: RayCaster, supersample: int = 4) -> np.ndarray:
     """Fraction of sub-pixel camera rays hitting the mesh, (h, w) float32."""
     w, h = view.width, view.height
     offs = (np.arange(supersample) + 0.5) / supersample
     cols = (np.arange(w)[:, None] + offs[None, :]).ravel()
     rows = (np.arange(h)[:, None] + offs[None, :]).ravel()
     uu, vv = np.meshgrid(cols, rows)
-    rays_in_cam = view.camera.cam_from_img(np.stack([uu.ravel(), vv.ravel()], axis=1))
-    dirs_cam = np.concatenate([rays_in_cam, np.ones((len(rays_in_cam), 1))], axis=1)
+    rays_in_cam = np.asarray(view.camera.cam_from_img(np.stack([uu.ravel(), vv.ravel()], 1)))
+    dirs_cam = np.concatenate([rays_in_cam, np.ones((rays_in_cam.shape[0], 1))], axis=1)
     dirs_world = dirs_cam @ view.cam_from_world[:, :3]
     origins = np.broadcast_to(view.centre, dirs_world.shape)
     hit = caster.occluded(origins, dirs_world)
@@ -669,8 +745,9 @@ def _coverage_masks(mesh: Mesh, view: View, caster: RayCaster, supersample: int 
     return np.asarray(hit.mean(axis=(1, 3)), dtype=np.float32)
 
 
-def generate_scene(options: SyntheticOptions, out_dir: str | Path, *,
-                   base_dir: str | Path = ".") -> dict[str, Any]:
+def generate_scene(
+    options: SyntheticOptions, out_dir: str | Path, *, base_dir: str | Path = "."
+) -> dict[str, Any]:
     """Render a synthetic scene with ground truth into ``out_dir``.
 
     Writes ``photos/``, ``masks/``, ``sparse/`` (COLMAP text model of the true cameras),
@@ -712,8 +789,16 @@ def generate_scene(options: SyntheticOptions, out_dir: str | Path, *,
     photos = []
     for k, (view, (env, info)) in enumerate(zip(views, lights, strict=True)):
         t0 = time.perf_counter()
-        scene = mitsuba_scene(mesh, albedo, lobe_weights, options.lobe_exponents, env, view,
-                              spp=options.spp, max_depth=options.max_depth)
+        scene = mitsuba_scene(
+            mesh,
+            albedo,
+            lobe_weights,
+            options.lobe_exponents,
+            env,
+            view,
+            spp=options.spp,
+            max_depth=options.max_depth,
+        )
         image = render(scene, seed=options.seed * 1000 + k)
         coverage = _coverage_masks(mesh, view, caster)
         mask = coverage >= 0.5
@@ -724,25 +809,36 @@ def generate_scene(options: SyntheticOptions, out_dir: str | Path, *,
         stem = Path(view.name).stem
         if options.format == "png":
             encoded = linear_to_srgb(np.clip(image, 0.0, 1.0))
-            write_png(out / "photos" / view.name,
-                      np.round(encoded * 255.0).astype(np.uint8))
+            write_png(out / "photos" / view.name, np.round(encoded * 255.0).astype(np.uint8))
         else:
             write_exr(out / "photos" / view.name, image)
         write_mask(out / "masks" / f"{stem}.png", mask)
         write_exr(out / "envmaps" / f"{stem}.exr", env * np.float32(exposure))
         clipped = float((image.max(axis=2)[mask] >= 1.0).mean()) if mask.any() else 0.0
-        photos.append({"name": view.name, "envmap": f"envmaps/{stem}.exr", "exposure": exposure,
-                       "object_pixels": int(mask.sum()), "clipped_fraction": clipped,
-                       "seconds": round(time.perf_counter() - t0, 3), **info})
-        log.info("rendered %s (%d/%d) in %.1f s", view.name, k + 1, len(views),
-                 time.perf_counter() - t0)
+        photos.append(
+            {
+                "name": view.name,
+                "envmap": f"envmaps/{stem}.exr",
+                "exposure": exposure,
+                "object_pixels": int(mask.sum()),
+                "clipped_fraction": clipped,
+                "seconds": round(time.perf_counter() - t0, 3),
+                **info,
+            }
+        )
+        log.info(
+            "rendered %s (%d/%d) in %.1f s", view.name, k + 1, len(views), time.perf_counter() - t0
+        )
     write_colmap_text(out / "sparse", views)
     save_mesh_ply(out / "mesh.ply", mesh, colors=linear_to_srgb(albedo))
     with atomic_path(out / "truth.npz") as tmp, open(tmp, "wb") as fh:
-        np.savez_compressed(fh, albedo=albedo.astype(np.float32),
-                            lobe_weights=lobe_weights.astype(np.float32),
-                            lobe_exponents=np.asarray(options.lobe_exponents, dtype=np.float64),
-                            material=material)
+        np.savez_compressed(
+            fh,
+            albedo=albedo.astype(np.float32),
+            lobe_weights=lobe_weights.astype(np.float32),
+            lobe_exponents=np.asarray(options.lobe_exponents, dtype=np.float64),
+            material=material,
+        )
     import mitsuba
 
     manifest = {

@@ -19,8 +19,15 @@ def _random_views(rng, k=5):
     for i in range(k):
         rot = Rotation.random(random_state=rng.integers(1 << 31)).as_matrix()
         t = rng.normal(size=3)
-        views.append(pinhole_view(f"img_{i}.png", width=320, height=240, focal=300.0 + 10 * i,
-                                  cam_from_world=np.concatenate([rot, t[:, None]], 1)))
+        views.append(
+            pinhole_view(
+                f"img_{i}.png",
+                width=320,
+                height=240,
+                focal=300.0 + 10 * i,
+                cam_from_world=np.concatenate([rot, t[:, None]], 1),
+            )
+        )
     return views
 
 
@@ -69,8 +76,13 @@ class TestColmapModel:
 
 class TestProject:
     def test_pinhole_by_hand(self):
-        view = pinhole_view("a", width=200, height=100, focal=50.0,
-                            cam_from_world=np.concatenate([np.eye(3), [[0], [0], [2.0]]], 1))
+        view = pinhole_view(
+            "a",
+            width=200,
+            height=100,
+            focal=50.0,
+            cam_from_world=np.concatenate([np.eye(3), [[0], [0], [2.0]]], 1),
+        )
         uv, depth = view.project(np.array([[0.0, 0.0, 0.0], [0.4, -0.2, 2.0], [0, 0, -5.0]]))
         np.testing.assert_allclose(uv[0], [100, 50])
         np.testing.assert_allclose(uv[1], [100 + 50 * 0.1, 50 - 50 * 0.05])

@@ -205,6 +205,11 @@ class TestOverexposureMask:
         got = overexposure_mask(img, 5.0, 0)
         assert got[6, 6] and got.sum() == 1
 
+    def test_nan_in_one_channel_does_not_hide_another(self) -> None:
+        img = np.zeros((8, 8, 3), np.float32)
+        img[3, 3] = (np.nan, 1.0, 0.0)
+        assert overexposure_mask(img, 0.98, 0)[3, 3]
+
     def test_no_overexposure(self) -> None:
         assert not overexposure_mask(np.zeros((9, 9, 3), np.float32), 0.98, 4).any()
 
@@ -289,6 +294,22 @@ class TestLinearise:
             "invalid": 0,
             "valid": 1200 - int(over.sum()),
         }
+
+    @pytest.mark.parametrize("bits", [8, 16])
+    def test_srgb_identical_to_kernel_for_every_code(self, bits: int) -> None:
+        levels = (1 << bits) - 1
+        codes = np.arange(levels + 1, dtype=np.float32).reshape(-1, 16)
+        stacked = np.stack([codes, codes[::-1], np.roll(codes, 5)], axis=2)
+        pixels = (stacked / np.float32(levels)).astype(np.float32)  # exactly code / levels
+        photo = Photo(pixels=pixels, is_float=False, bit_depth=bits, path=Path("codes.png"))
+        result = linearise(photo, None, LineariseOptions(overexposure_level=1.0, dilate_px=0))
+        np.testing.assert_array_equal(result.rgb, srgb_to_linear(pixels))
+
+    def test_srgb_values_between_codes(self) -> None:
+        """A hand-made Photo whose values are not code / 255 is decoded all the same."""
+        pixels = np.random.default_rng(8).random((10, 12, 3)).astype(np.float32) * 0.9
+        result = linearise(_photo(pixels), None, LineariseOptions())
+        np.testing.assert_array_equal(result.rgb, srgb_to_linear(pixels))
 
     def test_linear_integer_photo(self) -> None:
         photo = self._integer_photo()

@@ -4,7 +4,14 @@ import numpy as np
 import pytest
 import trimesh
 
-from relight.mesh import MeshError, load_mesh, make_mesh, save_mesh_ply, vertex_areas, vertex_normals
+from relight.mesh import (
+    MeshError,
+    load_mesh,
+    make_mesh,
+    save_mesh_ply,
+    vertex_areas,
+    vertex_normals,
+)
 
 
 @pytest.fixture

@@ -26,7 +26,7 @@ class TestResolveScene:
 
     @pytest.mark.parametrize("bad", ["../etc", "a/../b", "..", ".hidden", "a b"])
     def test_unsafe_names_rejected(self, bad):
-        with pytest.raises(SceneError, match="not allowed|does not exist"):
+        with pytest.raises(SceneError, match=r"not allowed|does not exist"):
             resolve_scene(bad, ROOT / "config/scenes")
 
     def test_unknown_name_lists_known(self):
@@ -66,7 +66,7 @@ class TestLoadScene:
 
     def test_missing_photo_folder(self, tmp_path):
         p = _write(tmp_path / "s.yaml", {"photos": "nope"})
-        with pytest.raises(SceneError, match="photos folder .* does not exist"):
+        with pytest.raises(SceneError, match=r"photos folder .* does not exist"):
             load_scene(p, SCHEMA)
 
     def test_given_geometry_needs_mesh_and_cameras(self, tmp_path):
@@ -95,8 +95,12 @@ class TestLoadScene:
 
 class TestFillDefaults:
     def test_nested(self):
-        schema = {"type": "object", "properties": {
-            "a": {"type": "object", "default": {}, "properties": {"b": {"default": 3}}}}}
+        schema = {
+            "type": "object",
+            "properties": {
+                "a": {"type": "object", "default": {}, "properties": {"b": {"default": 3}}}
+            },
+        }
         assert fill_defaults({}, schema) == {"a": {"b": 3}}
         assert fill_defaults({"a": {"b": 5}}, schema) == {"a": {"b": 5}}
 

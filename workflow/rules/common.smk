@@ -7,7 +7,7 @@ from snakemake.exceptions import WorkflowError
 
 from relight.scene import SceneError, load_scene, resolve_scene
 
-RESULTS = config["results"].rstrip("/") or "."
+RESULTS = str(Path(config["results"]))
 SCENES_DIR = Path(workflow.basedir) / "config" / "scenes"
 with open(Path(workflow.basedir) / "workflow" / "schemas" / "scene.schema.yaml") as _fh:
     SCENE_SCHEMA = yaml.safe_load(_fh)

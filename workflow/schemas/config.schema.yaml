@@ -31,7 +31,7 @@ properties:
     properties:
       overexposure_level:
         type: number
-        minimum: 0
+        exclusiveMinimum: 0
         maximum: 1
         description: >
           Encoded level (0-1) at or above which a channel counts as overexposed in integer

@@ -3,8 +3,6 @@
 from relight.geometry import import_given_geometry
 from relight.logs import configure
 
-snakemake = snakemake  # type: ignore[name-defined]  # noqa: F821, PLW0127
-
 configure(snakemake.log[0])
 import_given_geometry(
     snakemake.input.mesh,

@@ -3,8 +3,6 @@
 from relight.inventory import build_inventory, write_inventory
 from relight.logs import configure
 
-snakemake = snakemake  # type: ignore[name-defined]  # noqa: F821, PLW0127
-
 configure(snakemake.log[0])
 src = snakemake.params.sources
 result = build_inventory(

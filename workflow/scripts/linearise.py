@@ -7,8 +7,6 @@ from relight.imageio import atomic_path, read_mask, read_photo, write_exr, write
 from relight.linearise import Encoding, LineariseOptions, linearise
 from relight.logs import configure
 
-snakemake = snakemake  # type: ignore[name-defined]  # noqa: F821, PLW0127
-
 log = configure(snakemake.log[0])
 photo = read_photo(snakemake.input.photo)
 mask_file = snakemake.input.get("mask")
@@ -18,5 +16,7 @@ result = linearise(photo, user_mask, options)
 write_exr(snakemake.output.image, result.rgb)
 write_mask(snakemake.output.mask, result.valid)
 with atomic_path(Path(snakemake.output.stats)) as tmp:
-    Path(tmp).write_text(json.dumps({"photo": str(snakemake.input.photo), **result.stats}, indent=2))
+    Path(tmp).write_text(
+        json.dumps({"photo": str(snakemake.input.photo), **result.stats}, indent=2)
+    )
 log.info("%s: %s", snakemake.input.photo, result.stats)

@@ -5,8 +5,6 @@ from pathlib import Path
 from relight.logs import configure
 from relight.synthetic import SyntheticOptions, generate_scene
 
-snakemake = snakemake  # type: ignore[name-defined]  # noqa: F821, PLW0127
-
 configure(snakemake.log[0])
 options = SyntheticOptions(**snakemake.params.options)
 generate_scene(options, Path(snakemake.output.manifest).parent, base_dir=snakemake.params.base_dir)

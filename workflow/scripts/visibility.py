@@ -4,8 +4,6 @@ from relight.logs import configure
 from relight.mesh import load_mesh
 from relight.visibility import VisibilityOptions, compute_visibility
 
-snakemake = snakemake  # type: ignore[name-defined]  # noqa: F821, PLW0127
-
 configure(snakemake.log[0])
 mesh = load_mesh(snakemake.input.mesh)
 options = VisibilityOptions(threads=snakemake.threads, **snakemake.params.options)

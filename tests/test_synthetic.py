@@ -1,0 +1,224 @@
+"""Tests of relight.synthetic: the conventions shared with Mitsuba, the BSDF, determinism."""
+
+import math
+
+import numpy as np
+import pytest
+import trimesh
+
+from relight import sphere
+from relight.cameras import pinhole_view
+from relight.mesh import make_mesh
+from relight.synthetic import (
+    MaterialSpec,
+    SyntheticOptions,
+    _look_at,
+    generate_scene,
+    mitsuba_scene,
+    trace_radiance,
+    vertex_targets,
+)
+
+mi = pytest.importorskip("mitsuba")
+
+
+@pytest.fixture(scope="module")
+def ball():
+    ico = trimesh.creation.icosphere(subdivisions=4)
+    return make_mesh(ico.vertices, ico.faces)
+
+
+def _view(width=64, height=48, focal=60.0, centre=(0.3, -4.0, 1.0)):
+    return pinhole_view(
+        "cam.png",
+        width=width,
+        height=height,
+        focal=focal,
+        cam_from_world=_look_at(np.array(centre), np.zeros(3)),
+    )
+
+
+def _lit_scene(mesh, env, albedo=0.5, lobes=(), exps=(), view=None):
+    n = mesh.n_vertices
+    return mitsuba_scene(
+        mesh,
+        np.full((n, 3), albedo),
+        np.tile(np.asarray(lobes, float), (n, 1)),
+        list(exps),
+        env,
+        view or _view(),
+        spp=4,
+    )
+
+
+class TestEnvmapConvention:
+    def test_mitsuba_reads_our_latlong(self, ball):
+        h = 64
+        dirs = sphere.latlong_directions(h, 2 * h)
+        env = (1.5 + dirs).astype(np.float32)  # R = 1.5 + x, G = 1.5 + y, B = 1.5 + z
+        scene = _lit_scene(ball, env)
+        emitter = scene.emitters()[0]
+        rng = np.random.default_rng(0)
+        d = rng.normal(size=(500, 3))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        si = mi.SurfaceInteraction3f()
+        si.wi = mi.Vector3f(*(-d.T.astype(np.float32)))
+        got = np.asarray(emitter.eval(si))
+        got = got.T if got.shape == (3, len(d)) else got
+        ours = sphere.latlong_bilinear(env, d)
+        # The same look-up up to float32 and the re-interpolation of mitsuba_envmap_bitmap.
+        np.testing.assert_allclose(got, ours, rtol=0, atol=2e-3)
+        # and the map is what we think: R - 1.5 is x, etc.
+        assert np.abs(got - 1.5 - d).max() < 0.03
+
+    def test_random_map_needs_the_resampling(self, ball):
+        """A map with texel-scale detail: handed over raw, Mitsuba's rows are off by up to half."""
+        rng = np.random.default_rng(5)
+        env = rng.uniform(0.5, 2.0, (16, 32, 3)).astype(np.float32)
+        emitter = _lit_scene(ball, env).emitters()[0]
+        d = rng.normal(size=(2000, 3))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        si = mi.SurfaceInteraction3f()
+        si.wi = mi.Vector3f(*(-d.T.astype(np.float32)))
+        got = np.asarray(emitter.eval(si))
+        got = got.T if got.shape == (3, len(d)) else got
+        err = np.abs(got - sphere.latlong_bilinear(env, d))
+        assert err.mean() < 0.02 and err.max() < 0.25  # raw map: mean 0.066, max 0.53
+
+
+class TestCameraConvention:
+    def test_mitsuba_rays_match_colmap_rays(self, ball):
+        view = _view()
+        scene = _lit_scene(ball, np.ones((8, 16, 3), np.float32), view=view)
+        sensor = scene.sensors()[0]
+        rng = np.random.default_rng(1)
+        uv = rng.uniform([0, 0], [view.width, view.height], size=(200, 2))
+        ray, _ = sensor.sample_ray(
+            mi.Float(0.0),
+            mi.Float(0.5),
+            mi.Point2f(*(uv / [view.width, view.height]).T.astype(np.float32)),
+            mi.Point2f(0.5, 0.5),
+        )
+        d_mi = np.asarray(ray.d)
+        d_mi = d_mi.T if d_mi.shape == (3, len(uv)) else d_mi
+        o_mi = np.asarray(ray.o)
+        o_mi = o_mi.T if o_mi.shape == (3, len(uv)) else o_mi
+        cam = view.camera.cam_from_img(uv)
+        d_ours = np.concatenate([cam, np.ones((len(cam), 1))], 1) @ view.cam_from_world[:, :3]
+        d_ours /= np.linalg.norm(d_ours, axis=1, keepdims=True)
+        np.testing.assert_allclose(d_mi, d_ours, atol=1e-5)
+        # Mitsuba starts rays on the near clip plane: on our ray, a little ahead of the centre
+        ahead = o_mi - view.centre
+        along = np.einsum("ij,ij->i", ahead, d_ours)
+        assert np.all(along > 0)
+        np.testing.assert_allclose(ahead, along[:, None] * d_ours, atol=1e-5)
+
+
+def _directional_albedo(cos_o, exponent, n=64, ss=4):
+    """Our own quadrature of the normalised Phong lobe's albedo at view angle acos(cos_o)."""
+    dirs, w = sphere.hemioct_supersample(n, ss)
+    dirs, w = dirs.reshape(-1, 3), w.reshape(-1)
+    out = []
+    for c in np.atleast_1d(cos_o):
+        wo = np.array([math.sqrt(max(0.0, 1 - c * c)), 0.0, c])
+        mirror = np.array([-wo[0], -wo[1], wo[2]])
+        lobe = (exponent + 2) / (2 * math.pi) * np.maximum(dirs @ mirror, 0) ** exponent
+        out.append(float((lobe * dirs[:, 2] * w).sum()))
+    return np.array(out)
+
+
+class TestBSDF:
+    """White-furnace checks: a convex ball under constant unit light reflects its albedo."""
+
+    def _trace(self, mesh, scene, view, k=150, spp=256):
+        rng = np.random.default_rng(2)
+        to_cam = view.centre - mesh.vertices
+        cos = np.einsum(
+            "ij,ij->i", to_cam / np.linalg.norm(to_cam, axis=1, keepdims=True), mesh.normals
+        )
+        ids = rng.choice(np.nonzero(cos > 0.3)[0], size=k, replace=False)
+        mean, err = trace_radiance(
+            scene, np.broadcast_to(view.centre, (k, 3)), vertex_targets(mesh, ids), spp=spp
+        )
+        return ids, cos[ids], mean, err
+
+    def test_lambert_furnace(self, ball):
+        view = _view()
+        env = np.ones((16, 32, 3), np.float32)
+        scene = _lit_scene(ball, env, albedo=0.6, view=view)
+        _, _, mean, err = self._trace(ball, scene, view, spp=64)
+        # Constant light, cosine-sampled: zero variance up to the emitter sampling.
+        assert np.abs(mean - 0.6).max() < 0.01 + 4 * err.max()
+
+    @pytest.mark.parametrize("exponent", [50.0, 500.0])
+    def test_phong_lobe_albedo_against_quadrature(self, ball, exponent):
+        view = _view()
+        env = np.ones((16, 32, 3), np.float32)
+        scene = _lit_scene(ball, env, albedo=0.0, lobes=(0.5,), exps=(exponent,), view=view)
+        _, cos, mean, err = self._trace(ball, scene, view, k=60, spp=512)
+        expected = 0.5 * _directional_albedo(cos, exponent)
+        # the ball is faceted (subdivision 4): shading normals differ a little from the
+        # per-vertex ones along the ray's hit point; allow 1.5 % on top of the noise
+        tol = 0.015 * expected[:, None] + 4 * err
+        assert np.all(np.abs(mean - expected[:, None]) < tol)
+        assert expected.max() > 0.45  # a near-normal view sees almost all of the lobe
+
+
+class TestOptions:
+    def test_defaults_valid(self):
+        opts = SyntheticOptions()
+        assert opts.photo_names()[0] == "view_000.png" and len(opts.photo_names()) == 12
+
+    @pytest.mark.parametrize(
+        ("kwargs", "match"),
+        [
+            ({"format": "jpg"}, "format"),
+            ({"n_photos": 0}, "n_photos"),
+            ({"width": 8}, "at least 16"),
+            ({"materials": [{"colour": [0.5, 0.5, 0.5], "lobes": [0.1]}]}, "lobe_exponents"),
+            ({"materials": [{"colour": [1.5, 0.5, 0.5], "lobes": [0, 0]}]}, "outside"),
+            ({"clip_fraction": 0.7}, "clip_fraction"),
+        ],
+    )
+    def test_errors(self, kwargs, match):
+        with pytest.raises(ValueError, match=match):
+            SyntheticOptions(**kwargs)
+
+    def test_materials_from_dicts(self):
+        opts = SyntheticOptions(materials=[{"colour": [0.1, 0.2, 0.3], "lobes": [0, 0]}])
+        assert isinstance(opts.materials[0], MaterialSpec)
+
+
+class TestGenerateScene:
+    def test_deterministic_and_complete(self, tmp_path):
+        opts = SyntheticOptions(
+            subdivisions=3, n_photos=2, width=32, height=32, spp=4, envmap_height=16, seed=3
+        )
+        a = generate_scene(opts, tmp_path / "a")
+        b = generate_scene(opts, tmp_path / "b")
+        for rel in [
+            "photos/view_000.png",
+            "photos/view_001.png",
+            "masks/view_000.png",
+            "envmaps/view_001.exr",
+            "mesh.ply",
+            "truth.npz",
+            "sparse/images.txt",
+        ]:
+            assert (tmp_path / "a" / rel).read_bytes() == (tmp_path / "b" / rel).read_bytes(), rel
+        assert a["n_vertices"] == b["n_vertices"] == 642
+        truth = np.load(tmp_path / "a" / "truth.npz")
+        assert truth["albedo"].shape == (642, 3) and truth["lobe_weights"].shape == (642, 2)
+        assert set(np.unique(truth["material"])) <= {0, 1, 2}
+        assert not list((tmp_path / "a").rglob("*.tmp*"))  # atomic writes left nothing behind
+
+    def test_bad_probe(self, tmp_path):
+        png = tmp_path / "probe.png"
+        from relight.imageio import write_png
+
+        write_png(png, np.zeros((8, 16, 3), np.uint8))
+        opts = SyntheticOptions(
+            subdivisions=2, n_photos=1, width=16, height=16, spp=1, envmaps=[str(png)]
+        )
+        with pytest.raises(ValueError, match="must be linear HDR"):
+            generate_scene(opts, tmp_path / "out")
