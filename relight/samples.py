@@ -3,9 +3,10 @@
 For a vertex x and a photo with camera centre C, the sample is kept when x projects inside the
 image (``border_px`` away from its edges), faces the camera, and the segment from x to C is not
 blocked by the mesh (embree, origin offset along the normal). Its colour is the photo's linear
-RGB averaged over the vertex's footprint: a disc of the vertex's area (one third of its faces'
-areas, scaled by ``footprint_scale``) projected into the image, read from a mip pyramid by
-trilinear interpolation. Pixels outside the photo's validity mask (overexposed, invalid, or
+RGB averaged over the vertex's footprint: the vertex's area (one third of its faces' areas,
+scaled by ``footprint_scale``) as a disc facing the camera, projected into the image, and
+averaged over the square of the same area around the projection, exactly (summed-area tables),
+never less than one pixel. Pixels outside the photo's validity mask (overexposed, invalid, or
 outside the user's mask) are left out of that average, and a sample whose footprint is less than
 ``min_valid_fraction`` valid gets zero confidence. Otherwise the confidence is cos(view angle),
 and zero when that is below ``min_cos_view`` (grazing views).
@@ -36,11 +37,11 @@ __all__ = [
     "FLAG_INVALID_PIXELS",
     "PhotoSamples",
     "SampleOptions",
+    "box_means",
     "gather",
     "load_samples",
-    "mip_pyramid",
     "sample_photo",
-    "sample_pyramid",
+    "summed_area_table",
 ]
 
 log = logging.getLogger(__name__)
@@ -92,7 +93,7 @@ class PhotoSamples:
     uv : ndarray of shape (k, 2), float32
         Projection in pixels (COLMAP convention).
     footprint_px : ndarray of shape (k,), float32
-        Diameter of the filter footprint in pixels.
+        Side of the square footprint in pixels (at least 1).
     valid_fraction : ndarray of shape (k,), float32
         Fraction of the footprint's pixels that are valid (the colour averages those only).
     """
@@ -119,106 +120,92 @@ class PhotoSamples:
             return str(data["photo"]), cls(**fields)
 
 
-def mip_pyramid(
-    image: np.ndarray, valid: np.ndarray, levels: int
-) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """A box-filter pyramid of the valid pixels.
+def summed_area_table(image: np.ndarray) -> np.ndarray:
+    """Summed-area table with a zero first row and column, float64.
 
     Parameters
     ----------
-    image : ndarray of shape (h, w, c)
-    valid : ndarray of shape (h, w), bool
-    levels : int
-        Number of levels (level 0 is the image itself).
+    image : ndarray of shape (h, w) or (h, w, c)
 
     Returns
     -------
-    weighted : list of ndarray (h_k, w_k, c)
-        Premultiplied colour: mean of image * valid over each level's pixel.
-    weight : list of ndarray (h_k, w_k)
-        Mean of valid over each pixel (the fraction of valid pixels it covers).
+    table : ndarray of shape (h + 1, w + 1) or (h + 1, w + 1, c)
+        ``table[r, c]`` is the sum of ``image[:r, :c]``.
+    """
+    img = np.asarray(image, dtype=np.float64)
+    if img.ndim not in (2, 3):
+        raise ValueError(f"{img.shape=} but expected (h, w) or (h, w, c)")
+    pad = ((1, 0), (1, 0)) + (((0, 0),) if img.ndim == 3 else ())
+    return np.asarray(np.pad(img, pad).cumsum(axis=0).cumsum(axis=1))
+
+
+def _integral(table: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Integral of the piecewise-constant image over [0, x] x [0, y]: bilinear in the table."""
+    h, w = table.shape[0] - 1, table.shape[1] - 1
+    x = np.clip(x, 0, w)
+    y = np.clip(y, 0, h)
+    x0 = np.minimum(np.floor(x).astype(np.int64), w - 1)
+    y0 = np.minimum(np.floor(y).astype(np.int64), h - 1)
+    fx, fy = x - x0, y - y0
+    if table.ndim == 3:
+        fx, fy = fx[:, None], fy[:, None]
+    return np.asarray(
+        table[y0, x0] * (1 - fx) * (1 - fy)
+        + table[y0, x0 + 1] * fx * (1 - fy)
+        + table[y0 + 1, x0] * (1 - fx) * fy
+        + table[y0 + 1, x0 + 1] * fx * fy
+    )
+
+
+def box_means(
+    weighted_table: np.ndarray, weight_table: np.ndarray, uv: np.ndarray, side_px: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Mean of the valid pixels over axis-aligned squares, exactly, from summed-area tables.
+
+    Parameters
+    ----------
+    weighted_table : ndarray of shape (h + 1, w + 1, c)
+        :func:`summed_area_table` of ``image * valid``.
+    weight_table : ndarray of shape (h + 1, w + 1)
+        :func:`summed_area_table` of ``valid``.
+    uv : ndarray of shape (k, 2)
+        Square centres in pixels (COLMAP convention: pixel (r, c) covers [c, c+1] x [r, r+1]).
+    side_px : ndarray of shape (k,)
+        Side of each square (at least one pixel is used).
+
+    Returns
+    -------
+    mean : ndarray of shape (k, c), float32
+        Mean over the valid part of the square (0 where nothing is valid).
+    valid_fraction : ndarray of shape (k,), float32
+        Valid fraction of the square's area (the part outside the image counts as invalid).
 
     Notes
     -----
-    Level k's pixel (r, c) covers level-0 pixels [2^k r, 2^k (r + 1)) x [2^k c, 2^k (c + 1));
-    odd sizes are padded with invalid pixels, so pixel centres stay at (c + 0.5) 2^k.
+    The integral of a piecewise-constant image over [0, x] x [0, y] is the bilinear
+    interpolation of its summed-area table, so a square with fractional corners is integrated
+    exactly in four look-ups, whatever its size.
     """
-    if image.ndim != 3 or image.shape[:2] != valid.shape:
-        raise ValueError(f"{image.shape=} and {valid.shape=} but expected (h, w, c) and (h, w)")
-    v = valid.astype(np.float32)
-    weighted = [image.astype(np.float32) * v[..., None]]
-    weight = [v]
-    for _ in range(1, levels):
-        prev_c, prev_w = weighted[-1], weight[-1]
-        h, w = prev_w.shape
-        if h == 1 and w == 1:
-            break
-        ph, pw = h + (h % 2), w + (w % 2)
-        pad = ((0, ph - h), (0, pw - w))
-        c = np.pad(prev_c, (*pad, (0, 0)))
-        wt = np.pad(prev_w, pad)
-        weighted.append(0.25 * (c[0::2, 0::2] + c[1::2, 0::2] + c[0::2, 1::2] + c[1::2, 1::2]))
-        weight.append(0.25 * (wt[0::2, 0::2] + wt[1::2, 0::2] + wt[0::2, 1::2] + wt[1::2, 1::2]))
-    return weighted, weight
+    uv = np.asarray(uv, dtype=np.float64)
+    if uv.ndim != 2 or uv.shape[1] != 2:
+        raise ValueError(f"{uv.shape=} but expected (k, 2)")
+    half = 0.5 * np.maximum(np.asarray(side_px, dtype=np.float64), 1.0)
+    x0, x1 = uv[:, 0] - half, uv[:, 0] + half
+    y0, y1 = uv[:, 1] - half, uv[:, 1] + half
 
+    def box(table: np.ndarray) -> np.ndarray:
+        return (
+            _integral(table, x1, y1)
+            - _integral(table, x0, y1)
+            - _integral(table, x1, y0)
+            + _integral(table, x0, y0)
+        )
 
-def _bilinear_taps(
-    level_shape: tuple[int, int], x: np.ndarray, y: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    h, w = level_shape
-    x0 = np.floor(x).astype(np.int64)
-    y0 = np.floor(y).astype(np.int64)
-    fx = (x - x0).astype(np.float32)
-    fy = (y - y0).astype(np.float32)
-    xs = np.clip(np.stack([x0, x0 + 1, x0, x0 + 1], 1), 0, w - 1)
-    ys = np.clip(np.stack([y0, y0, y0 + 1, y0 + 1], 1), 0, h - 1)
-    wts = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], 1)
-    return ys, xs, wts, np.ones_like(fx)
-
-
-def sample_pyramid(
-    pyramid: tuple[list[np.ndarray], list[np.ndarray]], uv: np.ndarray, diameter_px: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Trilinear look-up of the valid-pixel mean over a footprint.
-
-    Parameters
-    ----------
-    pyramid : output of :func:`mip_pyramid`
-    uv : ndarray of shape (k, 2)
-        Pixel coordinates (COLMAP convention: pixel centres at +0.5).
-    diameter_px : ndarray of shape (k,)
-        Footprint diameter; level log2(diameter) is read (level 0 below one pixel).
-
-    Returns
-    -------
-    rgb : ndarray of shape (k, c), float32
-        Mean colour of the valid pixels in the footprint (0 where none is valid).
-    valid_fraction : ndarray of shape (k,), float32
-        Fraction of the footprint's (filter-weighted) pixels that are valid.
-    """
-    weighted, weight = pyramid
-    n_levels = len(weighted)
-    # Level l's bilinear tent has a standard deviation of 0.41 x 2^l pixels; a box of width D
-    # has 0.29 D: read level log2(D / sqrt 2) so that the two match.
-    level = np.clip(np.log2(np.maximum(diameter_px / np.sqrt(2.0), 1.0)), 0, n_levels - 1)
-    lo = np.floor(level).astype(np.int64)
-    hi = np.minimum(lo + 1, n_levels - 1)
-    frac = (level - lo).astype(np.float32)
-    k, c = len(uv), weighted[0].shape[2]
-    acc_c = np.zeros((k, c), np.float32)
-    acc_w = np.zeros(k, np.float32)
-    for which, lvl_weight in ((lo, 1.0 - frac), (hi, frac)):
-        for lvl in np.unique(which):
-            sel = np.nonzero(which == lvl)[0]
-            scale = 2.0**lvl
-            x = uv[sel, 0] / scale - 0.5
-            y = uv[sel, 1] / scale - 0.5
-            ys, xs, wts, _ = _bilinear_taps(weight[lvl].shape, x, y)
-            tw = wts * lvl_weight[sel, None]
-            acc_c[sel] += np.einsum("kt,ktc->kc", tw, weighted[lvl][ys, xs])
-            acc_w[sel] += np.einsum("kt,kt->k", tw, weight[lvl][ys, xs])
-    rgb = np.where(acc_w[:, None] > 1e-8, acc_c / np.maximum(acc_w, 1e-8)[:, None], 0.0)
-    return rgb.astype(np.float32), np.clip(acc_w, 0.0, 1.0)
+    colour = box(weighted_table)
+    count = box(weight_table)
+    area = (2 * half) ** 2
+    mean = np.where(count[:, None] > 1e-9, colour / np.maximum(count, 1e-9)[:, None], 0.0)
+    return mean.astype(np.float32), np.clip(count / area, 0.0, 1.0).astype(np.float32)
 
 
 def _footprint_px(
@@ -301,10 +288,11 @@ def sample_photo(
     )
 
     radius = options.footprint_scale * np.sqrt(areas[idx[sel]] / np.pi)
-    diameter = _footprint_px(view, points[sel], dirs[sel], radius)
-    n_levels = max(1, int(np.ceil(np.log2(max(float(diameter.max(initial=1.0)), 1.0)))) + 2)
-    pyramid = mip_pyramid(image, valid, n_levels)
-    rgb, valid_fraction = sample_pyramid(pyramid, uv[sel], diameter)
+    side = np.sqrt(np.pi) / 2 * _footprint_px(view, points[sel], dirs[sel], radius)
+    vmask = valid.astype(np.float64)
+    rgb, valid_fraction = box_means(
+        summed_area_table(image * vmask[..., None]), summed_area_table(vmask), uv[sel], side
+    )
 
     cos_sel = cos_view[sel]
     grazing = cos_sel < options.min_cos_view
@@ -321,7 +309,7 @@ def sample_photo(
         view_world=dirs[sel].astype(np.float32),
         view_local=view_local.astype(np.float32),
         uv=uv[sel].astype(np.float32),
-        footprint_px=diameter.astype(np.float32),
+        footprint_px=np.maximum(side, 1.0).astype(np.float32),
         valid_fraction=valid_fraction.astype(np.float32),
     )
 

@@ -679,35 +679,31 @@ def vertex_targets(mesh: Mesh, vertex_ids: np.ndarray, nudge: float = 1e-3) -> n
 
 
 def footprint_radiance(
-    scene: Any,
-    view: View,
-    uv: np.ndarray,
-    diameter_px: np.ndarray,
-    *,
-    spp: int = 256,
-    seed: int = 0,
+    scene: Any, view: View, uv: np.ndarray, side_px: np.ndarray, *, spp: int = 256, seed: int = 0
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Mean radiance the camera sees over a disc of ``diameter_px`` around each ``uv``.
+    """Mean radiance the camera sees over a square of ``side_px`` around each ``uv``.
 
-    The reference for a footprint-filtered sample: ``spp`` camera rays per disc, on a Vogel
-    spiral (evenly spread, deterministic), each traced by Mitsuba with one path sample.
+    The reference for a footprint-filtered sample: camera rays through a centred
+    sqrt(spp) x sqrt(spp) grid over the square, each traced by Mitsuba with one path sample.
 
     Returns
     -------
     mean, stderr : ndarray of shape (k, 3)
+        The stderr is the spread of the ray values over sqrt(spp): an upper bound on the noise
+        (it includes the radiance's variation across the square).
     """
     k = len(uv)
-    golden = math.pi * (3 - math.sqrt(5))
-    idx = np.arange(spp)
-    r = np.sqrt((idx + 0.5) / spp)
-    offsets = 0.5 * np.stack([r * np.cos(golden * idx), r * np.sin(golden * idx)], axis=1)
-    pix = uv[:, None, :] + offsets[None, :, :] * np.asarray(diameter_px)[:, None, None]
-    rays = view.camera.cam_from_img(pix.reshape(-1, 2))
-    dirs = np.concatenate([rays, np.ones((len(rays), 1))], axis=1) @ view.cam_from_world[:, :3]
+    m = max(1, round(math.sqrt(spp)))
+    grid = (np.arange(m) + 0.5) / m - 0.5
+    gx, gy = np.meshgrid(grid, grid)
+    offsets = np.stack([gx.ravel(), gy.ravel()], axis=1)
+    pix = uv[:, None, :] + offsets[None, :, :] * np.asarray(side_px)[:, None, None]
+    rays = np.asarray(view.camera.cam_from_img(pix.reshape(-1, 2)))
+    dirs = np.concatenate([rays, np.ones((rays.shape[0], 1))], axis=1) @ view.cam_from_world[:, :3]
     origins = np.broadcast_to(view.centre, dirs.shape)
     value, _ = trace_radiance(scene, origins, origins + dirs, spp=1, seed=seed)
-    value = value.reshape(k, spp, 3)
-    return value.mean(axis=1), value.std(axis=1) / math.sqrt(max(spp - 1, 1))
+    value = value.reshape(k, m * m, 3)
+    return value.mean(axis=1), value.std(axis=1) / math.sqrt(max(m * m - 1, 1))
 
 
 def trace_hits(scene: Any, origins: np.ndarray, targets: np.ndarray) -> np.ndarray:

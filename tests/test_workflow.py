@@ -1,0 +1,121 @@
+"""The workflow end to end on the tiny synthetic scene: outputs, reruns, targets, bad input."""
+
+import json
+
+import numpy as np
+import pytest
+import yaml
+
+from relight.imageio import read_exr, read_mask, read_photo
+from relight.mesh import load_mesh
+from relight.samples import load_samples
+from relight.visibility import Visibility
+
+from .conftest import planned_jobs, run_snakemake
+
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("tiny")]
+
+
+class TestOutputs:
+    def test_every_stage_wrote_its_artifact(self, tiny_run):
+        base = tiny_run / "results" / "tiny"
+        inventory = json.loads((base / "inventory.json").read_text())
+        stems = [p["stem"] for p in inventory["photos"]]
+        assert len(stems) == 12 and inventory["skipped"] == []
+        mesh = load_mesh(base / "geometry" / "mesh.ply")
+        truth_mesh = load_mesh(base / "synthetic" / "mesh.ply")
+        np.testing.assert_array_equal(mesh.vertices, truth_mesh.vertices)  # order kept
+        vis = Visibility.load(base / "visibility" / "visibility.npz")
+        assert vis.n_vertices == mesh.n_vertices and vis.resolution == 32
+        samples = load_samples(base / "samples" / "samples.npz")
+        assert list(samples["photo_names"]) == [f"{s}.png" for s in stems]
+        k = len(samples["vertex"])
+        assert k > 12 * 300
+        for key, shape in [
+            ("rgb", (k, 3)),
+            ("view_world", (k, 3)),
+            ("view_local", (k, 3)),
+            ("confidence", (k,)),
+            ("photo", (k,)),
+            ("uv", (k, 2)),
+        ]:
+            assert samples[key].shape == shape, key
+        assert (samples["confidence"] > 0).mean() > 0.5
+        np.testing.assert_allclose(np.linalg.norm(samples["view_local"], axis=1), 1, atol=1e-5)
+        # local z is the cosine to the normal: positive, since back-facing vertices get none
+        assert samples["view_local"][:, 2].min() > 0
+
+    def test_overexposed_pixels_are_masked(self, tiny_run):
+        base = tiny_run / "results" / "tiny"
+        clipped_total = 0
+        for stem in ("view_000", "view_001", "view_002"):
+            photo = read_photo(base / "synthetic" / "photos" / f"{stem}.png")
+            obj = read_mask(base / "synthetic" / "masks" / f"{stem}.png")
+            valid = read_mask(base / "images" / f"{stem}.mask.png")
+            clipped = (photo.pixels.max(axis=2) >= 0.98) & obj
+            clipped_total += clipped.sum()
+            assert not (valid & clipped).any()
+            assert not (valid & ~obj).any()
+            stats = json.loads((base / "images" / f"{stem}.json").read_text())
+            assert stats["overexposed"] >= clipped.sum()
+            linear = read_exr(base / "images" / f"{stem}.exr")
+            assert linear.dtype == np.float32 and linear.shape == (256, 256, 3)
+        assert clipped_total > 100  # the scene does overexpose (clip_fraction 2 %)
+
+
+class TestReruns:
+    def test_second_run_plans_nothing(self, tiny_run):
+        proc = run_snakemake(tiny_run, "-n", "--config", "scene=tiny")
+        assert planned_jobs(proc) == {}
+
+    def test_linearise_parameter_reruns_only_what_depends_on_it(self, tiny_run, tmp_path):
+        extra = tmp_path / "extra.yaml"
+        extra.write_text(yaml.safe_dump({"linearise": {"dilate_px": 3}}))
+        proc = run_snakemake(tiny_run, "-n", "--configfile", str(extra), "--config", "scene=tiny")
+        assert planned_jobs(proc) == {"linearise": 12, "samples_photo": 12, "samples": 1, "all": 1}
+
+    def test_visibility_parameter_reruns_only_visibility(self, tiny_run, tmp_path):
+        extra = tmp_path / "extra.yaml"
+        extra.write_text(yaml.safe_dump({"visibility": {"resolution": 16}}))
+        proc = run_snakemake(tiny_run, "-n", "--configfile", str(extra), "--config", "scene=tiny")
+        assert planned_jobs(proc) == {"visibility": 1, "all": 1}
+
+    def test_samples_parameter_reruns_samples_only(self, tiny_run, tmp_path):
+        extra = tmp_path / "extra.yaml"
+        extra.write_text(yaml.safe_dump({"samples": {"min_cos_view": 0.2}}))
+        proc = run_snakemake(tiny_run, "-n", "--configfile", str(extra), "--config", "scene=tiny")
+        assert planned_jobs(proc) == {"samples_photo": 12, "samples": 1, "all": 1}
+
+    def test_one_stage_reruns_alone(self, tiny_run):
+        proc = run_snakemake(tiny_run, "-n", "--forcerun", "visibility", "--config", "scene=tiny")
+        assert planned_jobs(proc) == {"visibility": 1, "all": 1}
+
+
+class TestTargets:
+    def test_literal_scene_target(self, tiny_run):
+        proc = run_snakemake(tiny_run, "-n", "scene=tiny")
+        assert planned_jobs(proc) == {"scene_target": 1}
+        run_snakemake(tiny_run, "scene=tiny")
+        assert (tiny_run / "scene=tiny").exists()
+        assert planned_jobs(run_snakemake(tiny_run, "-n", "scene=tiny")) == {}
+
+
+class TestBadInput:
+    def test_unknown_config_key_is_named(self, tmp_path):
+        proc = run_snakemake(tmp_path, "-n", "--config", "scene=tiny", "bogus_key=1", check=False)
+        assert proc.returncode != 0 and "bogus_key" in proc.stdout + proc.stderr
+
+    @pytest.mark.parametrize("name", ["../tiny", "a/../../b", ".."])
+    def test_unsafe_scene_name(self, tmp_path, name):
+        proc = run_snakemake(tmp_path, "-n", f"scene={name}", check=False)
+        out = proc.stdout + proc.stderr
+        assert proc.returncode != 0
+        assert not (tmp_path / "results").exists()
+        assert "not allowed" in out or "No rule to produce" in out or "does not exist" in out
+
+    def test_reconstruct_scene_says_what_is_missing(self, tmp_path):
+        (tmp_path / "pics").mkdir()
+        scene = tmp_path / "mine.yaml"
+        scene.write_text(yaml.safe_dump({"photos": "pics"}))
+        proc = run_snakemake(tmp_path, "-n", "--config", f"scene={scene}", check=False)
+        assert proc.returncode != 0 and "reconstruct" in proc.stdout + proc.stderr
