@@ -56,6 +56,10 @@ def build_inventory(
     if on_unreadable not in ("skip", "fail"):
         raise ValueError(f"{on_unreadable=} but expected 'skip' or 'fail'")
     photos_dir = Path(photos_dir)
+    if not photos_dir.is_dir():
+        raise InventoryError(f"{photos_dir}: photo folder does not exist")
+    if masks_dir is not None and not Path(masks_dir).is_dir():
+        raise InventoryError(f"{masks_dir}: mask folder does not exist")
     try:
         files = list_photos(photos_dir)
     except SceneError as err:

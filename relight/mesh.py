@@ -164,10 +164,58 @@ def make_mesh(
     return Mesh(vertices, faces, normals, valid & used, dict(attributes or {}))
 
 
+def _read_obj(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Positions (``v``) in file order and faces (``f``, fan-triangulated) of an OBJ file.
+
+    trimesh's OBJ loader splits vertices at texture seams and drops unused ones even with
+    ``process=False``, which would break per-vertex correspondence; this reader keeps the
+    file's vertex list as it is. Texture coordinates, normals and groups are ignored.
+    """
+    vertices: list[list[float]] = []
+    faces: list[list[int]] = []
+    with open(path, encoding="utf-8", errors="replace") as fh:
+        for lineno, line in enumerate(fh, start=1):
+            parts = line.split()
+            if not parts:
+                continue
+            try:
+                if parts[0] == "v":
+                    vertices.append([float(x) for x in parts[1:4]])
+                    if len(vertices[-1]) != 3:
+                        raise ValueError("a vertex needs x, y and z")
+                elif parts[0] == "f":
+                    idx = [int(p.split("/")[0]) for p in parts[1:]]
+                    if len(idx) < 3:
+                        raise ValueError("a face needs at least 3 vertices")
+                    idx = [i - 1 if i > 0 else len(vertices) + i for i in idx]
+                    faces.extend([idx[0], idx[k], idx[k + 1]] for k in range(1, len(idx) - 1))
+            except ValueError as err:
+                raise MeshError(f"{path}: line {lineno}: {err}: {line.strip()!r}") from err
+    if not vertices:
+        raise MeshError(f"{path}: no vertices (v lines) found")
+    return np.array(vertices, dtype=np.float64), np.array(faces, dtype=np.int64).reshape(-1, 3)
+
+
+def _ply_normals(loaded: trimesh.Trimesh) -> np.ndarray | None:
+    """Normals stored in a PLY file (binary: structured array; ASCII: dict of columns)."""
+    raw = loaded.metadata.get("_ply_raw", {}).get("vertex", {}).get("data")
+    if raw is None:
+        return None
+    if isinstance(raw, dict):
+        names = set(raw)
+        columns = {k: np.asarray(raw[k]).ravel() for k in ("nx", "ny", "nz") if k in names}
+    else:
+        names = set(raw.dtype.names or ())
+        columns = {k: raw[k].ravel() for k in ("nx", "ny", "nz") if k in names}
+    if len(columns) != 3:
+        return None
+    return np.stack([columns["nx"], columns["ny"], columns["nz"]], axis=1).astype(np.float64)
+
+
 def load_mesh(path: str | Path) -> Mesh:
     """Load a PLY/OBJ/OFF/STL mesh without touching its vertex order.
 
-    Normals stored in the file are kept; otherwise area-weighted normals are computed.
+    Normals stored in a PLY file are kept; otherwise area-weighted normals are computed.
 
     Raises
     ------
@@ -179,17 +227,16 @@ def load_mesh(path: str | Path) -> Mesh:
         raise MeshError(f"{path}: mesh file does not exist")
     if path.stat().st_size == 0:
         raise MeshError(f"{path}: mesh file is empty")
+    if path.suffix.lower() == ".obj":
+        vertices, faces = _read_obj(path)
+        return make_mesh(vertices, faces, source=str(path))
     try:
         loaded = trimesh.load(path, process=False, force="mesh")
     except Exception as err:  # trimesh raises many kinds
         raise MeshError(f"{path}: cannot read mesh: {err}") from err
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.vertices) == 0:
         raise MeshError(f"{path}: no triangle mesh found")
-    normals = None
-    if "vertex_normals" in loaded._cache.cache or path.suffix.lower() == ".ply":
-        raw = loaded.metadata.get("_ply_raw", {}).get("vertex", {}).get("data")
-        if raw is not None and {"nx", "ny", "nz"} <= set(raw.dtype.names or ()):
-            normals = np.stack([raw["nx"], raw["ny"], raw["nz"]], axis=1).astype(np.float64)
+    normals = _ply_normals(loaded) if path.suffix.lower() == ".ply" else None
     return make_mesh(loaded.vertices, loaded.faces, normals, source=str(path))
 
 

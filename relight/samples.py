@@ -211,13 +211,23 @@ def box_means(
 def _footprint_px(
     view: View, points: np.ndarray, dirs_to_cam: np.ndarray, radius: np.ndarray
 ) -> np.ndarray:
-    """Projected diameter of discs of ``radius`` facing the camera, any camera model."""
-    helper = np.where(np.abs(dirs_to_cam[:, 2:3]) < 0.9, [[0.0, 0.0, 1.0]], [[1.0, 0.0, 0.0]])
-    side = np.cross(dirs_to_cam, helper)
-    side /= np.linalg.norm(side, axis=1, keepdims=True)
+    """Projected diameter of discs of ``radius`` facing the camera, any camera model.
+
+    The disc is measured along two perpendicular radii in the camera's image-plane axes (x and
+    y of the camera frame, made perpendicular to the line of sight); the diameter returned is
+    that of the circle of the same projected area.
+    """
+    rot = view.cam_from_world[:, :3]
+    axes = []
+    for row in (rot[0], rot[1]):  # the camera's x and y axes in world coordinates
+        side = row[None, :] - np.einsum("kj,j->k", dirs_to_cam, row)[:, None] * dirs_to_cam
+        axes.append(side / np.linalg.norm(side, axis=1, keepdims=True))
     uv0, _ = view.project(points)
-    uv1, _ = view.project(points + side * radius[:, None])
-    return np.asarray(2.0 * np.linalg.norm(uv1 - uv0, axis=1))
+    uv1, _ = view.project(points + axes[0] * radius[:, None])
+    uv2, _ = view.project(points + axes[1] * radius[:, None])
+    a = np.linalg.norm(uv1 - uv0, axis=1)
+    b = np.linalg.norm(uv2 - uv0, axis=1)
+    return np.asarray(2.0 * np.sqrt(a * b))
 
 
 def sample_photo(
@@ -290,8 +300,10 @@ def sample_photo(
     radius = options.footprint_scale * np.sqrt(areas[idx[sel]] / np.pi)
     side = np.sqrt(np.pi) / 2 * _footprint_px(view, points[sel], dirs[sel], radius)
     vmask = valid.astype(np.float64)
+    # np.where, not a product: an invalid pixel may hold NaN or Inf (NaN * 0 is NaN)
+    data = np.where(valid[..., None], image, 0.0)
     rgb, valid_fraction = box_means(
-        summed_area_table(image * vmask[..., None]), summed_area_table(vmask), uv[sel], side
+        summed_area_table(data), summed_area_table(vmask), uv[sel], side
     )
 
     cos_sel = cos_view[sel]
@@ -326,15 +338,10 @@ def gather(paths: list[str | Path], out: str | Path) -> dict[str, int]:
         names.append(name)
         parts.append(s)
     fields = PhotoSamples.__dataclass_fields__
-    if parts:
-        merged = {k: np.concatenate([getattr(s, k) for s in parts]) for k in fields}
-    else:
-        merged = {k: np.zeros((0,)) for k in fields}
-    photo = (
-        np.concatenate([np.full(len(s.vertex), i, dtype=np.int16) for i, s in enumerate(parts)])
-        if parts
-        else np.zeros(0, np.int16)
-    )
+    if not parts:
+        raise ValueError("gather needs at least one per-photo sample file")
+    merged = {k: np.concatenate([getattr(s, k) for s in parts]) for k in fields}
+    photo = np.concatenate([np.full(len(s.vertex), i, dtype=np.int16) for i, s in enumerate(parts)])
     with atomic_path(Path(out)) as tmp, open(tmp, "wb") as fh:
         arrays: dict[str, Any] = {"photo_names": np.array(names), "photo": photo, **merged}
         np.savez_compressed(fh, **arrays)

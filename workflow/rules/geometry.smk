@@ -13,5 +13,7 @@ rule geometry_given:
         cameras_dir=given_cameras_dir,
     log:
         f"{RESULTS}/{{scene}}/logs/geometry_given.log",
+    benchmark:
+        f"{RESULTS}/{{scene}}/benchmarks/geometry_given.tsv"
     script:
         "../scripts/geometry_given.py"

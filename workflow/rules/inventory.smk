@@ -12,5 +12,7 @@ checkpoint inventory:
         on_unreadable=config["on_unreadable_photo"],
     log:
         f"{RESULTS}/{{scene}}/logs/inventory.log",
+    benchmark:
+        f"{RESULTS}/{{scene}}/benchmarks/inventory.tsv"
     script:
         "../scripts/inventory.py"

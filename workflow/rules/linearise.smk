@@ -14,5 +14,7 @@ rule linearise:
         options=config["linearise"],
     log:
         f"{RESULTS}/{{scene}}/logs/linearise/{{photo}}.log",
+    benchmark:
+        f"{RESULTS}/{{scene}}/benchmarks/linearise/{{photo}}.tsv"
     script:
         "../scripts/linearise.py"

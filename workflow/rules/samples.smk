@@ -12,6 +12,8 @@ rule samples_photo:
         options=config["samples"],
     log:
         f"{RESULTS}/{{scene}}/logs/samples/{{photo}}.log",
+    benchmark:
+        f"{RESULTS}/{{scene}}/benchmarks/samples/{{photo}}.tsv"
     script:
         "../scripts/samples_photo.py"
 
