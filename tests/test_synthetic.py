@@ -222,3 +222,38 @@ class TestGenerateScene:
         )
         with pytest.raises(ValueError, match="must be linear HDR"):
             generate_scene(opts, tmp_path / "out")
+
+
+class TestFromSharedData:
+    """A scanned mesh (Y up) under a real light probe, when ../shared/data is there."""
+
+    def test_bunny_under_uffizi(self, tmp_path):
+        from .conftest import SHARED_DATA
+
+        mesh = SHARED_DATA / "meshes" / "bunny_28k.obj"
+        probe = SHARED_DATA / "envmaps" / "uffizi.hdr"
+        if not (mesh.is_file() and probe.is_file()):
+            pytest.skip("no ../shared/data")
+        opts = SyntheticOptions(
+            mesh=str(mesh),
+            up_axis="y",
+            n_photos=2,
+            width=48,
+            height=48,
+            spp=4,
+            envmaps=[str(probe)],
+            envmap_height=32,
+        )
+        manifest = generate_scene(opts, tmp_path)
+        assert manifest["n_vertices"] > 20000
+        assert [p["probe"] for p in manifest["photos"]] == ["uffizi.hdr", "uffizi.hdr"]
+        from relight.imageio import read_exr
+        from relight.mesh import load_mesh
+
+        out = load_mesh(tmp_path / "mesh.ply")
+        extent = out.vertices.max(0) - out.vertices.min(0)
+        # the bunny is taller than deep: after the Y-up -> Z-up turn, z is not the thinnest axis
+        assert extent[2] > extent[1]
+        assert np.linalg.norm(out.vertices, axis=1).max() == pytest.approx(1.0, abs=1e-6)
+        env = read_exr(tmp_path / "envmaps" / "view_000.exr")
+        assert env.shape == (32, 64, 3) and env.min() >= 0

@@ -119,3 +119,83 @@ class TestBadInput:
         scene.write_text(yaml.safe_dump({"photos": "pics"}))
         proc = run_snakemake(tmp_path, "-n", "--config", f"scene={scene}", check=False)
         assert proc.returncode != 0 and "reconstruct" in proc.stdout + proc.stderr
+
+
+def _digest(folder):
+    import hashlib
+
+    return {
+        p.relative_to(folder).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
+
+
+@pytest.fixture(scope="module")
+def given_run(tiny_run, tmp_path_factory):
+    import shutil
+
+    src = tiny_run / "results" / "tiny" / "synthetic"
+    data = tmp_path_factory.mktemp("given_data")
+    for sub in ("photos", "masks", "sparse"):
+        shutil.copytree(src / sub, data / sub)
+    shutil.copy(src / "mesh.ply", data / "scan.ply")
+    # one photo that cannot be decoded, with a mask and a camera, to be skipped
+    (data / "photos" / "broken.png").write_bytes(b"\x89PNG\r\n\x1a\n" + b"\0" * 40)
+    shutil.copy(data / "masks" / "view_000.png", data / "masks" / "broken.png")
+    images = (data / "sparse" / "images.txt").read_text().splitlines()
+    first = next(line for line in images if line and not line.startswith("#"))
+    fields = first.split()
+    fields[0], fields[-1] = "99", "broken.png"
+    (data / "sparse" / "images.txt").write_text("\n".join([*images, " ".join(fields), ""]) + "\n")
+    scene = data / "given.yaml"
+    scene.write_text(
+        yaml.safe_dump(
+            {
+                "photos": "photos",
+                "masks": "masks",
+                "encoding": "srgb",
+                "geometry": {"source": "given", "mesh": "scan.ply", "cameras": "sparse"},
+            }
+        )
+    )
+    before = _digest(data)
+    workdir = tmp_path_factory.mktemp("given_run")
+    run_snakemake(workdir, "--config", f"scene={scene}")
+    return data, before, workdir / "results" / "given"
+
+
+class TestGivenGeometryScene:
+    """The tiny scene's photos, masks, mesh and cameras handed in as a user's scene."""
+
+    def test_inputs_never_modified(self, given_run):
+        data, before, _ = given_run
+        assert _digest(data) == before
+
+    def test_unreadable_photo_skipped_with_a_warning(self, given_run):
+        _, _, base = given_run
+        inventory = json.loads((base / "inventory.json").read_text())
+        assert [s["path"].rsplit("/", 1)[1] for s in inventory["skipped"]] == ["broken.png"]
+        assert "broken.png" in inventory["skipped"][0]["reason"]
+        assert len(inventory["photos"]) == 12
+        assert "broken.png" in (base / "logs" / "inventory.log").read_text()
+
+    def test_same_samples_as_the_synthetic_path(self, given_run, tiny_run):
+        _, _, base = given_run
+        ours = load_samples(base / "samples" / "samples.npz")
+        ref = load_samples(tiny_run / "results" / "tiny" / "samples" / "samples.npz")
+        assert list(ours["photo_names"]) == list(ref["photo_names"])
+        for key in ("vertex", "photo", "rgb", "confidence", "view_local"):
+            np.testing.assert_array_equal(ours[key], ref[key], err_msg=key)
+
+    def test_fail_policy_stops_the_run(self, given_run, tmp_path):
+        data, _, _ = given_run
+        proc = run_snakemake(
+            tmp_path,
+            "--config",
+            f"scene={data / 'given.yaml'}",
+            "on_unreadable_photo=fail",
+            check=False,
+        )
+        assert proc.returncode != 0
+        assert "broken.png" in proc.stdout + proc.stderr
