@@ -22,7 +22,7 @@ include: "workflow/rules/samples.smk"
 
 rule all:
     input:
-        scene_outputs(DEFAULT_SCENE),
+        default_scene_outputs,
     default_target: True
 
 
@@ -30,6 +30,6 @@ rule all:
 # named "scene=NAME"; this rule makes that target run the scene.
 rule scene_target:
     input:
-        lambda wildcards: scene_outputs(wildcards.scene),
+        scene_target_inputs,
     output:
         touch("scene={scene}"),

@@ -74,6 +74,7 @@ class TestHiddenVertices:
             assert len(hidden) > 1000 and len(sampled) > 1000
             assert not np.isin(sampled, hidden).any(), np.intersect1d(sampled, hidden)[:10]
             total_hidden += len(hidden)
+        print(f"\n0 of {total_hidden} hidden (vertex, photo) pairs got a sample")
         assert total_hidden > 3 * 1000
 
 

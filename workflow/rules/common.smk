@@ -52,6 +52,18 @@ def scene_outputs(name):
     return [f"{base}/samples/samples.npz", f"{base}/visibility/visibility.npz"]
 
 
+def default_scene_outputs(wildcards):
+    return scene_outputs(DEFAULT_SCENE)
+
+
+def scene_target_inputs(wildcards):
+    return scene_outputs(wildcards.scene)
+
+
+def scene_encoding(wildcards):
+    return get_scene(wildcards.scene).encoding
+
+
 wildcard_constraints:
     scene=r"[A-Za-z0-9][A-Za-z0-9_.\-]*",
     photo=r"[^/]+",

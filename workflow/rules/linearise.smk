@@ -10,7 +10,7 @@ rule linearise:
         mask=f"{RESULTS}/{{scene}}/images/{{photo}}.mask.png",
         stats=f"{RESULTS}/{{scene}}/images/{{photo}}.json",
     params:
-        encoding=lambda wildcards: get_scene(wildcards.scene).encoding,
+        encoding=scene_encoding,
         options=config["linearise"],
     log:
         f"{RESULTS}/{{scene}}/logs/linearise/{{photo}}.log",
