@@ -14,7 +14,6 @@ import scipy.sparse as sp
 from relight import rotation, sphere
 from relight.haar import haar2d, haar_matrix, ihaar2d
 from relight.rotation import (
-    rotate_to_world,
     Blend,
     Domain,
     RotationTable,
@@ -23,6 +22,7 @@ from relight.rotation import (
     resampling_matrix,
     rotate,
     rotate_exact,
+    rotate_to_world,
     rotation_table_filename,
     wavelet_rotation_matrix,
 )
