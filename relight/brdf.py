@@ -1892,9 +1892,11 @@ def world_slices(
     relative error of about ``N * 1e-7`` that is systematic per sample (through the rounded
     norms of ``n`` and ``v``), so lobes with ``N > 2000`` are windowed in float64.
 
-    Measured on 2 cores (numpy + OpenBLAS, ``default_basis()``, ``ss = 2``): about 5.5 s per
-    1e5 samples at ``n = 32`` with one worker, 3.5 s with ``SliceOptions(workers=2)``; energy
-    errors against the directional albedo below 0.1 % for views up to 80 degrees.
+    Measured (numpy + OpenBLAS, ``default_basis()``, ``ss = 2``, calls of 1e4 samples): about
+    6 s of one core per 1e5 samples at ``n = 32`` and 4.5 s at ``n = 16``; about 3.5 s wall
+    with ``SliceOptions(workers=2)`` on an idle 2-core machine. Energy errors against the
+    directional albedo stay below 0.11 % (``n = 16``) and 0.05 % (``n = 32``) for views up to
+    80 degrees.
     """
     b = _check_basis(basis)
     n_ = _check_map_size(n)
