@@ -318,32 +318,33 @@ class TestMetrics:
             psnr_hdr(np.ones((2, 3)), np.ones((3, 3)))
 
 
+@pytest.fixture(scope="module")
+def mitsuba_setup():
+    from relight.imageio import read_photo
+    from relight.synthetic import _rotate_envmap_z, sky_envmap
+    from relight.validate import default_view, validation_object
+
+    from .conftest import SHARED_DATA
+
+    probe = SHARED_DATA / "envmaps" / "uffizi.hdr"
+    if probe.is_file():
+        env = _rotate_envmap_z(read_photo(probe).pixels, 0.3, 128)
+    else:
+        env = sky_envmap(128, np.array([0.5, 0.3, 0.8]))
+    return validation_object(subdivisions=4), default_view(192, 192), env
+
+
 @pytest.mark.slow
 @pytest.mark.xdist_group("mitsuba_forward")
 class TestAgainstMitsuba:
     """Our per-vertex radiance against Mitsuba 3's under a real light probe (Uffizi if present,
     else the procedural sky), direct light with shadows, at n = 32."""
 
-    @pytest.fixture(scope="class")
-    def setup(self):
-        from relight.imageio import read_photo
-        from relight.synthetic import _rotate_envmap_z, sky_envmap
-        from relight.validate import default_view, validation_object
-
-        from .conftest import SHARED_DATA
-
-        probe = SHARED_DATA / "envmaps" / "uffizi.hdr"
-        if probe.is_file():
-            env = _rotate_envmap_z(read_photo(probe).pixels, 0.3, 128)
-        else:
-            env = sky_envmap(128, np.array([0.5, 0.3, 0.8]))
-        return validation_object(subdivisions=4), default_view(192, 192), env
-
     @pytest.mark.parametrize("material", ["diffuse", "glossy", "specular"])
-    def test_psnr_h_at_least_35_db(self, setup, material):
+    def test_psnr_h_at_least_35_db(self, mitsuba_setup, material):
         from relight.validate import compare_with_mitsuba
 
-        mesh, view, env = setup
+        mesh, view, env = mitsuba_setup
         r = compare_with_mitsuba(mesh, view, env, material, 32, reference_spp=2048, image_spp=256)
         print(
             f"\n{material}, n = 32: {r.n_vertices} vertices, PSNR-H {r.psnr_h_vertices:.2f} dB "
@@ -354,20 +355,19 @@ class TestAgainstMitsuba:
         assert r.psnr_h_vertices >= 35.0
 
 
+@pytest.fixture(scope="module")
+def cli_scene(tmp_path_factory):
+    from relight.synthetic import SyntheticOptions, generate_scene
+
+    out = tmp_path_factory.mktemp("cli_scene")
+    generate_scene(
+        SyntheticOptions(subdivisions=3, n_photos=1, width=48, height=48, spp=4, envmap_height=16),
+        out,
+    )
+    return out
+
+
 class TestCLI:
-    @pytest.fixture(scope="class")
-    def scene(self, tmp_path_factory):
-        from relight.synthetic import SyntheticOptions, generate_scene
-
-        out = tmp_path_factory.mktemp("cli_scene")
-        generate_scene(
-            SyntheticOptions(
-                subdivisions=3, n_photos=1, width=48, height=48, spp=4, envmap_height=16
-            ),
-            out,
-        )
-        return out
-
     def _args(self, scene, tmp_path, *light):
         return [
             "--mesh",
@@ -385,7 +385,8 @@ class TestCLI:
             str(tmp_path / "relit"),
         ]
 
-    def test_envmap_and_point_light(self, scene, tmp_path):
+    def test_envmap_and_point_light(self, cli_scene, tmp_path):
+        scene = cli_scene
         from relight.cli import main
         from relight.imageio import read_exr, read_photo
 
@@ -409,7 +410,8 @@ class TestCLI:
         assert main(self._args(scene, tmp_path, "--light-direction", "0", "0", "1")) == 0
         assert read_exr(tmp_path / "relit.exr").max() > 0
 
-    def test_errors_name_the_problem(self, scene, tmp_path, capsys):
+    def test_errors_name_the_problem(self, cli_scene, tmp_path, capsys):
+        scene = cli_scene
         from relight.cli import main
 
         args = self._args(scene, tmp_path, "--point-light", "0", "0", "5")

@@ -575,34 +575,35 @@ class TestRotateExact:
             rotate_exact(np.ones((1, 3)), np.zeros((16, 16)), 6)
 
 
+@pytest.fixture(scope="module")
+def small_pixel_table():
+    return build_rotation_table(16, 8, 8, ss=2, domain="pixel", threshold=0.0)
+
+
 class TestRotateToWorld:
     """The transposed rotation that carries local texel integrals to the world map."""
 
-    @pytest.fixture(scope="class")
-    def pixel_table(self):
-        return build_rotation_table(16, 8, 8, ss=2, domain="pixel", threshold=0.0)
-
-    def test_adjoint_of_rotate(self, pixel_table):
+    def test_adjoint_of_rotate(self, small_pixel_table):
         rng = np.random.default_rng(11)
         normals = rng.normal(size=(20, 3))
         local = rng.uniform(size=(20, 2, 64))
         world = rng.uniform(size=(20, 16, 16))
-        moved = rotate_to_world(pixel_table, normals, local)  # (20, 2, 256)
-        there = rotate(pixel_table, normals, world).reshape(20, 64)
+        moved = rotate_to_world(small_pixel_table, normals, local)  # (20, 2, 256)
+        there = rotate(small_pixel_table, normals, world).reshape(20, 64)
         lhs = np.einsum("kcs,ks->kc", moved, world.reshape(20, -1))
         rhs = np.einsum("kct,kt->kc", local, there)
         np.testing.assert_allclose(lhs, rhs, rtol=1e-6)
 
-    def test_integrals_conserved(self, pixel_table):
+    def test_integrals_conserved(self, small_pixel_table):
         rng = np.random.default_rng(12)
         normals = rng.normal(size=(30, 3))
         local = rng.uniform(size=(30, 3, 8, 8))
-        moved = rotate_to_world(pixel_table, normals, local)
+        moved = rotate_to_world(small_pixel_table, normals, local)
         np.testing.assert_allclose(moved.sum(-1), local.reshape(30, 3, -1).sum(-1), rtol=1e-5)
 
-    def test_lands_on_the_normals_side(self, pixel_table):
+    def test_lands_on_the_normals_side(self, small_pixel_table):
         normals = np.array([[0.0, 0.0, 1.0], [0.6, -0.8, 0.0], [0.0, 0.0, -1.0]])
-        moved = rotate_to_world(pixel_table, normals, np.ones((3, 1, 64)))
+        moved = rotate_to_world(small_pixel_table, normals, np.ones((3, 1, 64)))
         dirs = sphere.oct_texel_directions(16).reshape(-1, 3)
         for k, nrm in enumerate(normals):
             mass = moved[k, 0]
@@ -611,9 +612,9 @@ class TestRotateToWorld:
             assert below < 1e-9 * mass.sum()
             assert mass[dirs @ nrm > 0].sum() > 0.8 * mass.sum()  # measured 0.85-0.92
 
-    def test_errors(self, pixel_table):
+    def test_errors(self, small_pixel_table):
         with pytest.raises(ValueError, match="expected"):
-            rotate_to_world(pixel_table, np.ones((2, 3)), np.ones((3, 1, 64)))
+            rotate_to_world(small_pixel_table, np.ones((2, 3)), np.ones((3, 1, 64)))
         wavelet = build_rotation_table(8, 8, 4, ss=1, domain="wavelet")
         with pytest.raises(ValueError, match="pixel"):
             rotate_to_world(wavelet, np.ones((1, 3)), np.ones((1, 1, 64)))
