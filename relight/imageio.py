@@ -34,7 +34,7 @@ import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Final, TypeAlias
+from typing import Any, Final, TypeAlias
 
 import cv2
 import numpy as np
@@ -48,6 +48,7 @@ __all__ = [
     "ImageError",
     "Photo",
     "atomic_path",
+    "atomic_savez",
     "atomic_write_bytes",
     "read_exr",
     "read_mask",
@@ -331,6 +332,15 @@ def atomic_write_bytes(path: PathLike, data: bytes | bytearray | memoryview) -> 
         raise TypeError(f"data is {type(data).__name__} but expected bytes")
     with atomic_path(path) as tmp, open(tmp, "wb") as fh:
         fh.write(data)
+
+
+def atomic_savez(path: PathLike, **arrays: Any) -> None:
+    """``np.savez_compressed`` of ``arrays`` to ``path``, atomically (see :func:`atomic_path`).
+
+    The path is used as given (no ``.npz`` is appended).
+    """
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        np.savez_compressed(fh, **arrays)
 
 
 def write_exr(

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from relight.cameras import View
-from relight.imageio import atomic_path
+from relight.imageio import atomic_savez
 from relight.mesh import Mesh, vertex_areas
 from relight.raycast import RayCaster
 from relight.sphere import local_frames
@@ -110,8 +110,7 @@ class PhotoSamples:
 
     def save(self, path: str | Path, *, photo: str) -> None:
         """Write as a compressed npz, atomically."""
-        with atomic_path(Path(path)) as tmp, open(tmp, "wb") as fh:
-            np.savez_compressed(fh, photo=np.array(photo), **self.__dict__)
+        atomic_savez(path, photo=np.array(photo), **self.__dict__)
 
     @classmethod
     def load(cls, path: str | Path) -> tuple[str, PhotoSamples]:
@@ -342,9 +341,8 @@ def gather(paths: list[str | Path], out: str | Path) -> dict[str, int]:
         raise ValueError("gather needs at least one per-photo sample file")
     merged = {k: np.concatenate([getattr(s, k) for s in parts]) for k in fields}
     photo = np.concatenate([np.full(len(s.vertex), i, dtype=np.int16) for i, s in enumerate(parts)])
-    with atomic_path(Path(out)) as tmp, open(tmp, "wb") as fh:
-        arrays: dict[str, Any] = {"photo_names": np.array(names), "photo": photo, **merged}
-        np.savez_compressed(fh, **arrays)
+    arrays: dict[str, Any] = {"photo_names": np.array(names), "photo": photo, **merged}
+    atomic_savez(out, **arrays)
     return {n: len(s.vertex) for n, s in zip(names, parts, strict=True)}
 
 

@@ -24,7 +24,7 @@ import numpy as np
 
 from relight import sphere
 from relight.cameras import View, pinhole_view, write_colmap_text
-from relight.imageio import atomic_path, read_photo, write_exr, write_mask, write_png
+from relight.imageio import atomic_path, atomic_savez, read_photo, write_exr, write_mask, write_png
 from relight.linearise import linear_to_srgb
 from relight.mesh import Mesh, load_mesh, make_mesh, save_mesh_ply
 from relight.raycast import RayCaster
@@ -827,14 +827,13 @@ def generate_scene(
         )
     write_colmap_text(out / "sparse", views)
     save_mesh_ply(out / "mesh.ply", mesh, colors=linear_to_srgb(albedo))
-    with atomic_path(out / "truth.npz") as tmp, open(tmp, "wb") as fh:
-        np.savez_compressed(
-            fh,
-            albedo=albedo.astype(np.float32),
-            lobe_weights=lobe_weights.astype(np.float32),
-            lobe_exponents=np.asarray(options.lobe_exponents, dtype=np.float64),
-            material=material,
-        )
+    atomic_savez(
+        out / "truth.npz",
+        albedo=albedo.astype(np.float32),
+        lobe_weights=lobe_weights.astype(np.float32),
+        lobe_exponents=np.asarray(options.lobe_exponents, dtype=np.float64),
+        material=material,
+    )
     import mitsuba
 
     manifest = {

@@ -15,16 +15,15 @@ from __future__ import annotations
 import logging
 import math
 import os
-import tempfile
 import threading
 import zipfile
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
+from relight.imageio import atomic_savez
 from relight.raycast import RayCaster
 from relight.sphere import oct_supersample
 
@@ -223,7 +222,7 @@ class Visibility:
         ``.npz`` is appended).
         """
         offset = math.nan if self.offset is None else self.offset
-        _atomic_savez(
+        atomic_savez(
             Path(path),
             format=np.array(_FORMAT),
             version=np.array(_VERSION),
@@ -272,24 +271,6 @@ class Visibility:
             )
         except (ValueError, TypeError, OSError, EOFError, KeyError, zipfile.BadZipFile) as err:
             raise ValueError(f"{path}: not a readable visibility file ({err})") from err
-
-
-def _atomic_savez(path: Path, **arrays: Any) -> None:
-    """``np.savez_compressed`` to a temporary file beside ``path``, then ``os.replace``."""
-    folder = path.parent if str(path.parent) else Path(".")
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez_compressed(fh, **arrays)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
 
 
 def _as_array(name: str, array: np.ndarray, shape: str, n: int | None) -> np.ndarray:
