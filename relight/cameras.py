@@ -69,6 +69,26 @@ class View:
             raise ValueError(f"{points_in_world.shape=} but expected (k, 3)")
         return points_in_world @ self.cam_from_world[:, :3].T + self.cam_from_world[:, 3]
 
+    def pixel_rays(self, uv: np.ndarray) -> np.ndarray:
+        """Unit world-frame directions of the camera rays through pixel positions.
+
+        Parameters
+        ----------
+        uv : ndarray of shape (k, 2)
+            Pixel coordinates (column, row), COLMAP's convention; any camera model.
+
+        Returns
+        -------
+        dirs : ndarray of shape (k, 3)
+            From the camera centre (:attr:`centre`) through each position.
+        """
+        uv = np.asarray(uv, dtype=np.float64)
+        if uv.ndim != 2 or uv.shape[1] != 2:
+            raise ValueError(f"{uv.shape=} but expected (k, 2)")
+        in_cam = np.asarray(self.camera.cam_from_img(uv))
+        dirs = np.concatenate([in_cam, np.ones((len(in_cam), 1))], 1) @ self.cam_from_world[:, :3]
+        return np.asarray(dirs / np.linalg.norm(dirs, axis=1, keepdims=True))
+
     def project(self, points_in_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Project world points into the image.
 

@@ -214,9 +214,7 @@ def rasterize(
     uu, vv = np.meshgrid(
         (np.arange(w)[:, None] + offs).ravel(), (np.arange(h)[:, None] + offs).ravel()
     )
-    cam = np.asarray(view.camera.cam_from_img(np.stack([uu.ravel(), vv.ravel()], 1)))
-    dirs = np.concatenate([cam, np.ones((len(cam), 1))], 1) @ view.cam_from_world[:, :3]
-    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    dirs = view.pixel_rays(np.stack([uu.ravel(), vv.ravel()], 1))
     origins = np.broadcast_to(view.centre, dirs.shape)
     t, face = caster.first_hit(origins, dirs)
     hit = face >= 0

@@ -698,8 +698,7 @@ def footprint_radiance(
     gx, gy = np.meshgrid(grid, grid)
     offsets = np.stack([gx.ravel(), gy.ravel()], axis=1)
     pix = uv[:, None, :] + offsets[None, :, :] * np.asarray(side_px)[:, None, None]
-    rays = np.asarray(view.camera.cam_from_img(pix.reshape(-1, 2)))
-    dirs = np.concatenate([rays, np.ones((rays.shape[0], 1))], axis=1) @ view.cam_from_world[:, :3]
+    dirs = view.pixel_rays(pix.reshape(-1, 2))
     origins = np.broadcast_to(view.centre, dirs.shape)
     value, _ = trace_radiance(scene, origins, origins + dirs, spp=1, seed=seed)
     value = value.reshape(k, m * m, 3)
@@ -732,9 +731,7 @@ def _coverage_masks(mesh: Mesh, view: View, caster: RayCaster, supersample: int 
     cols = (np.arange(w)[:, None] + offs[None, :]).ravel()
     rows = (np.arange(h)[:, None] + offs[None, :]).ravel()
     uu, vv = np.meshgrid(cols, rows)
-    rays_in_cam = np.asarray(view.camera.cam_from_img(np.stack([uu.ravel(), vv.ravel()], 1)))
-    dirs_cam = np.concatenate([rays_in_cam, np.ones((rays_in_cam.shape[0], 1))], axis=1)
-    dirs_world = dirs_cam @ view.cam_from_world[:, :3]
+    dirs_world = view.pixel_rays(np.stack([uu.ravel(), vv.ravel()], 1))
     origins = np.broadcast_to(view.centre, dirs_world.shape)
     hit = caster.occluded(origins, dirs_world)
     hit = hit.reshape(h, supersample, w, supersample)

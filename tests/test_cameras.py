@@ -104,3 +104,19 @@ class TestProject:
         view = _random_views(np.random.default_rng(4), 1)[0]
         with pytest.raises(ValueError, match=r"expected \(k, 3\)"):
             view.project(np.zeros((4, 2)))
+
+
+class TestPixelRays:
+    def test_rays_reproject_to_their_pixels(self):
+        view = _random_views(np.random.default_rng(5), 1)[0]
+        uv = np.random.default_rng(6).uniform([0, 0], [320, 240], size=(100, 2))
+        dirs = view.pixel_rays(uv)
+        np.testing.assert_allclose(np.linalg.norm(dirs, axis=1), 1.0)
+        back, depth = view.project(view.centre + 3.0 * dirs)
+        np.testing.assert_allclose(back, uv, atol=1e-8)
+        assert np.all(depth > 0)
+
+    def test_shape_error(self):
+        view = _random_views(np.random.default_rng(7), 1)[0]
+        with pytest.raises(ValueError, match=r"expected \(k, 2\)"):
+            view.pixel_rays(np.zeros((3, 3)))
