@@ -41,6 +41,7 @@ import scipy.linalg
 import scipy.sparse as sp
 
 from relight import sphere
+from relight.haar import haar2d, ihaar2d
 
 __all__ = [
     "IRLS",
@@ -50,8 +51,10 @@ __all__ = [
     "LightingResult",
     "QPResult",
     "gram",
+    "irls_weights",
     "kkt_residual",
     "laplacian",
+    "robust_loss",
     "solve_lighting",
     "solve_nonneg_qp",
 ]
@@ -982,22 +985,76 @@ class LightingResult:
     seconds: dict[str, float] = field(default_factory=dict)
 
 
-def _irls_weights(
+def _huber_delta(ru: Float64Array, options: LightingOptions, eps: float) -> float:
+    mad = float(np.median(np.abs(ru - np.median(ru)))) if ru.size else 0.0
+    return max(options.huber_k * _MAD_TO_SIGMA * mad, eps)
+
+
+def irls_weights(
     r: Float64Array, used: BoolArray, options: LightingOptions, eps: float
 ) -> Float64Array:
-    """IRLS weights (ALGORITHMS.md 5.3) of the residuals; 0 on rows not used."""
+    """IRLS weights of residuals (ALGORITHMS.md 5.3), as :func:`solve_lighting` uses them.
+
+    Parameters
+    ----------
+    r : ndarray of shape (m,)
+        Residuals ``A x - y``.
+    used : ndarray of shape (m,), bool
+        Rows of positive confidence; the others get weight 0.
+    options : LightingOptions
+        ``irls`` picks the loss: smoothed L1 ``1 / sqrt(r^2 + eps^2)``, Huber
+        ``min(1, delta / |r|)`` with ``delta = huber_k * 1.4826 * MAD(r[used])`` (not below
+        ``eps``), or 1.
+    eps : float
+        Smoothing of the L1 loss (absolute, in the units of ``r``).
+
+    Returns
+    -------
+    omega : ndarray of shape (m,), float64
+    """
     omega = np.zeros_like(r)
     ru = r[used]
     if options.irls is IRLS.L1:
         omega[used] = 1.0 / np.sqrt(ru * ru + eps * eps)
     elif options.irls is IRLS.HUBER:
-        mad = float(np.median(np.abs(ru - np.median(ru))))
-        delta = max(options.huber_k * _MAD_TO_SIGMA * mad, eps)
+        delta = _huber_delta(ru, options, eps)
         abs_r = np.abs(ru)
         omega[used] = np.where(abs_r <= delta, 1.0, delta / np.maximum(abs_r, delta))
     else:
         omega[used] = 1.0
     return omega
+
+
+def robust_loss(
+    r: Float64Array, used: BoolArray, options: LightingOptions, eps: float
+) -> Float64Array:
+    """The loss whose IRLS weights :func:`irls_weights` gives, per row (0 on rows not used).
+
+    Smoothed L1 ``sqrt(r^2 + eps^2) - eps``, Huber ``r^2 / 2`` inside ``delta`` and
+    ``delta (|r| - delta / 2)`` outside, or ``r^2 / 2``; the objective an outer iteration
+    should decrease (ALGORITHMS.md 5.4: monitor the robust objective, not the reweighted
+    least-squares value).
+
+    Parameters
+    ----------
+    r, used, options, eps
+        As in :func:`irls_weights`.
+
+    Returns
+    -------
+    loss : ndarray of shape (m,), float64
+    """
+    loss = np.zeros_like(r)
+    ru = r[used]
+    if options.irls is IRLS.L1:
+        loss[used] = np.sqrt(ru * ru + eps * eps) - eps
+    elif options.irls is IRLS.HUBER:
+        delta = _huber_delta(ru, options, eps)
+        abs_r = np.abs(ru)
+        loss[used] = np.where(abs_r <= delta, 0.5 * ru * ru, delta * (abs_r - 0.5 * delta))
+    else:
+        loss[used] = 0.5 * ru * ru
+    return loss
 
 
 def solve_lighting(
@@ -1008,6 +1065,8 @@ def solve_lighting(
     options: LightingOptions | None = None,
     *,
     x0: npt.ArrayLike | None = None,
+    transform: npt.ArrayLike | str | None = None,
+    estimate_condition: bool = True,
 ) -> LightingResult:
     """One photo's lighting in one channel: robust, smooth, non-negative least squares.
 
@@ -1032,6 +1091,16 @@ def solve_lighting(
     x0 : array_like of shape (n, n) or (n^2,), optional
         Warm start (e.g. the previous outer iteration's lighting). The IRLS weights are always
         restarted from 1.
+    transform : array_like of shape (n^2, n^2) or "haar", optional
+        The rows are given in a coefficient domain (e.g. Haar, as the transport stores them):
+        the pixel-domain design matrix is ``rows @ transform``. Then the Gram is carried to
+        the pixel domain once per pass, ``T^T H T`` and ``T^T g``, and predictions are
+        ``rows @ (T x)``. For orthonormal Haar coefficients ``c = H x`` of a pixel row,
+        ``transform = H``, or ``"haar"``, which does the same with the fast transforms
+        (:func:`relight.haar.haar2d` / ``ihaar2d`` over the Gram's rows, ``O(n^4 log n)``
+        instead of two ``n^6`` products).
+    estimate_condition : bool, default True
+        Estimate ``cond(H)`` of the last pass (one more Cholesky factorisation); NaN if not.
 
     Returns
     -------
@@ -1127,6 +1196,33 @@ def solve_lighting(
             raise ValueError(f"x0.shape={x.shape} but expected ({n_}, {n_}) or ({n_var},)")
         x = np.maximum(x.reshape(n_var), 0.0)
 
+    t_mat: Float64Array | None = None
+    fast_haar = isinstance(transform, str)
+    if fast_haar:
+        if transform != "haar":
+            raise ValueError(f"transform={transform!r} but expected 'haar' or a matrix")
+    elif transform is not None:
+        t_mat = np.asarray(transform, dtype=np.float64)
+        if t_mat.shape != (n_var, n_var):
+            raise ValueError(f"transform.shape={t_mat.shape} but expected ({n_var}, {n_var})")
+
+    def coefficients(v: Float64Array) -> Float64Array:
+        if fast_haar:
+            return np.asarray(haar2d(v.reshape(1, n_, n_)), dtype=np.float64).reshape(n_var)
+        return v if t_mat is None else np.asarray(t_mat @ v)
+
+    def to_pixels(h_: Float64Array, g_: Float64Array) -> tuple[Float64Array, Float64Array]:
+        """``T^T H T`` and ``T^T g``."""
+        if fast_haar:
+            # Rows of a symmetric H are its columns: synthesise the rows, transpose, repeat.
+            r1 = np.asarray(ihaar2d(h_.reshape(n_var, n_, n_)), dtype=np.float64)
+            r1 = r1.reshape(n_var, n_var).T.copy()
+            r2 = np.asarray(ihaar2d(r1.reshape(n_var, n_, n_)), dtype=np.float64)
+            gp = np.asarray(ihaar2d(g_.reshape(1, n_, n_)), dtype=np.float64).reshape(n_var)
+            return r2.reshape(n_var, n_var), gp
+        assert t_mat is not None
+        return t_mat.T @ h_ @ t_mat, t_mat.T @ g_
+
     q = laplacian(n_, kind=opts.laplacian, angle_weighted=opts.angle_weighted).tocoo()
     abs_y = np.abs(y[used])
     typical = float(np.median(abs_y)) or float(abs_y.max()) or 1.0
@@ -1146,25 +1242,33 @@ def solve_lighting(
     for k in range(passes):
         weights: Float64Array | ChunkWeights
         if fuse and k > 0:
+            x_coef = coefficients(x)
 
             def weights(
                 sl: slice,
                 block: FloatArray,
-                x_prev: Float64Array = x,
+                x_prev: Float64Array = x_coef,
                 omega_out: Float64Array = omega,
             ) -> Float64Array:
                 with np.errstate(invalid="ignore", over="ignore"):
                     rk = block @ x_prev - y[sl]
-                omega_out[sl] = _irls_weights(rk, used[sl], opts, eps)
+                omega_out[sl] = irls_weights(rk, used[sl], opts, eps)
                 return np.asarray(kappa[sl] * omega_out[sl])
 
         else:
             weights = kappa * omega
         h, g, stats = _gram(source, y, weights, opts.chunk)
-        seconds["gram"] += stats.seconds
         if h.shape != (n_var, n_var):
             raise ValueError(f"rows have {h.shape[0]} columns but expected n^2 = {n_var}")
-        lam = opts.smoothness * stats.max_diag
+        max_diag = stats.max_diag
+        if t_mat is not None or fast_haar:
+            t0 = time.perf_counter()
+            h, g = to_pixels(h, g)
+            h = 0.5 * (h + h.T)
+            max_diag = float(np.diag(h).max())
+            seconds["gram"] += time.perf_counter() - t0
+        seconds["gram"] += stats.seconds
+        lam = opts.smoothness * max_diag
         if lam > 0:
             h[q.row, q.col] += lam * q.data
         t0 = time.perf_counter()
@@ -1174,13 +1278,13 @@ def solve_lighting(
         x = qp.x
         if not fuse or k == passes - 1:
             t0 = time.perf_counter()
-            r = _predict(source, x, m) - y
+            r = _predict(source, coefficients(x), m) - y
             seconds["residual"] += time.perf_counter() - t0
-            omega = _irls_weights(r, used, opts, eps)
+            omega = irls_weights(r, used, opts, eps)
     if qp is None:  # unreachable: passes >= 1
         raise RuntimeError("no IRLS pass ran")
     t0 = time.perf_counter()
-    condition = _condition_estimate(h)
+    condition = _condition_estimate(h) if estimate_condition else math.nan
     seconds["condition"] = time.perf_counter() - t0
     residual_rms = float(np.sqrt(np.mean(r[used] ** 2)))
     return LightingResult(

@@ -240,17 +240,30 @@ def load_mesh(path: str | Path) -> Mesh:
     return make_mesh(loaded.vertices, loaded.faces, normals, source=str(path))
 
 
-def save_mesh_ply(path: str | Path, mesh: Mesh, colors: np.ndarray | None = None) -> None:
+def save_mesh_ply(
+    path: str | Path,
+    mesh: Mesh,
+    colors: np.ndarray | None = None,
+    extra: dict[str, np.ndarray] | None = None,
+) -> None:
     """Write a binary little-endian PLY with positions, normals and optional RGB colours.
 
-    ``colors`` is (n, 3) float in [0, 1] (stored as uint8) or uint8. Written atomically.
+    ``colors`` is (n, 3) float in [0, 1] (stored as uint8) or uint8. ``extra`` adds float32
+    vertex properties, one (n,) array per name. Written atomically.
     """
     path = Path(path)
     n = mesh.n_vertices
     names = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
     if colors is not None:
         names += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    extra = extra or {}
+    for key, values in extra.items():
+        if np.shape(values) != (n,):
+            raise ValueError(f"extra[{key!r}].shape={np.shape(values)} but expected ({n},)")
+        names.append((key, "<f4"))
     vert = np.empty(n, dtype=names)
+    for key, values in extra.items():
+        vert[key] = values
     for k, key in enumerate("xyz"):
         vert[key] = mesh.vertices[:, k]
         vert["n" + key] = mesh.normals[:, k]

@@ -245,6 +245,7 @@ def render_image(
     basis: BRDFBasis,
     *,
     envmap: np.ndarray | None = None,
+    light: np.ndarray | None = None,
     visibility: Visibility | None = None,
     resolution: int = 32,
     point_light: np.ndarray | None = None,
@@ -264,6 +265,9 @@ def render_image(
     basis : BRDFBasis
     envmap : ndarray of shape (h, 2h, 3), optional
         Linear lat-long environment map (project convention); with ``visibility``.
+    light : ndarray of shape (resolution, resolution, 3), optional
+        The environment as a world-frame octahedral map of texel means instead (e.g. a
+        photo's estimated lighting); with ``visibility``.
     visibility : Visibility, optional
         Per-vertex visibility at ``resolution`` (required with ``envmap``).
     resolution : int
@@ -288,10 +292,14 @@ def render_image(
     facing = mesh.valid & (np.einsum("ij,ij->i", views, mesh.normals) > 0)
     idx = np.nonzero(facing)[0]
     radiance = np.zeros((mesh.n_vertices, 3))
-    if envmap is not None:
+    if envmap is not None or light is not None:
         if visibility is None or visibility.resolution != resolution:
             raise ValueError(f"an environment map needs visibility at resolution {resolution}")
-        light = sphere.latlong_to_oct(envmap, resolution, ss=4)
+        if light is None:
+            assert envmap is not None
+            light = sphere.latlong_to_oct(envmap, resolution, ss=4)
+        elif light.shape != (resolution, resolution, 3):
+            raise ValueError(f"{light.shape=} but expected ({resolution}, {resolution}, 3)")
         radiance[idx] = envmap_radiance(
             mesh.normals[idx],
             views[idx],
