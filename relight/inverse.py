@@ -1,0 +1,644 @@
+"""The inverse renderer: per-photo lighting and per-vertex reflectance, by alternation.
+
+Haber et al. 2009, section 5; ALGORITHMS.md 5.4. Given the samples (vertex ``x_p``, photo
+``i_p``, linear RGB ``y_p``, confidence ``kappa_p``) and their transport rows ``r_pb`` (sparse
+Haar rows per basis BRDF, :mod:`relight.transport`), the model is
+
+    y_pc ~ sum_b w[x_p, b, c] <r_pb, L_{i_p, c}>,    w[x, b, c] = sum_m beta[x, m] c[m, b, c],
+
+and :func:`invert` minimises the robust data term over the lighting ``L >= 0`` (one octahedral
+map per photo and channel) and the reflectance ``beta, c >= 0`` by alternating
+
+* **A**, per photo and channel, the lighting QP with IRLS restarted from 1
+  (:func:`relight.lighting.solve_lighting`, rows ``sum_b w_b r_pb`` carried from the Haar to
+  the pixel domain through the Gram);
+* **B1**, the per-vertex blending weights (:func:`relight.reflectance.solve_blending`) and
+  **B2**, the per-material coefficients (:func:`relight.reflectance.solve_materials`), with
+  the IRLS weights of A's final residuals;
+* **B3**, the gauge: mean diffuse albedo ``reference_albedo`` in every channel
+  (:func:`relight.reflectance.fix_gauge`, the lighting divided by the same factor) and the
+  per-material scale (:func:`relight.reflectance.renormalise`);
+
+until the relative decrease of the robust objective falls below ``tol``. The initialisation is
+the paper's HSV k-means (:func:`relight.reflectance.hsv_kmeans_init`).
+"""
+
+from __future__ import annotations
+
+import enum
+import json
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from relight import reflectance as refl
+from relight.brdf import BRDFBasis
+from relight.haar import haar2d
+from relight.lighting import (
+    LightingOptions,
+    LightingResult,
+    irls_weights,
+    robust_loss,
+    solve_lighting,
+)
+from relight.transport import Transport
+
+__all__ = [
+    "InverseOptions",
+    "InverseResult",
+    "SampleSet",
+    "invert",
+    "options_from_config",
+    "photo_ranges",
+    "run_relight",
+]
+
+log = logging.getLogger(__name__)
+
+Float64Array = npt.NDArray[np.float64]
+
+
+@dataclass(kw_only=True)
+class InverseOptions:
+    """Options of :func:`invert` (the ``inverse:`` block of the workflow config).
+
+    Attributes
+    ----------
+    n_materials : int
+        ``M``, materials found by the HSV k-means initialisation (>= 1).
+    max_iterations : int
+        Most outer iterations (A, B1, B2, B3), >= 1.
+    tol : float
+        Stop when the robust objective falls by less than this fraction in one iteration.
+    lighting : LightingOptions
+        The lighting QP (smoothness, IRLS, solver tolerance and iteration cap).
+    lighting_rows : int
+        Most samples per photo in the lighting step, drawn at random once (seeded) from those
+        of positive confidence; 0 uses all. The lighting has ``n^2`` unknowns per channel, so
+        a few times ``n^2`` rows determine it; the material step always uses every sample.
+    blend_l1 : float
+        Relative L1 weight of the blending weights (:func:`relight.reflectance.solve_blending`).
+    reference_albedo : float
+        The gauge: the mean diffuse albedo over the observed vertices, every channel.
+    specular_fraction : float
+        Initial weight of the non-Lambert basis BRDFs relative to the diffuse albedo.
+    chroma_weighted : bool
+        Chroma-weighted HSV features for the k-means (:func:`relight.reflectance.hsv_kmeans_init`).
+    seed : int
+    """
+
+    n_materials: int = 3
+    max_iterations: int = 12
+    tol: float = 1e-3
+    lighting: LightingOptions = field(default_factory=LightingOptions)
+    lighting_rows: int = 16384
+    blend_l1: float = 1e-3
+    reference_albedo: float = 0.5
+    specular_fraction: float = 0.05
+    chroma_weighted: bool = True
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.lighting, dict):
+            self.lighting = LightingOptions(**self.lighting)
+        if not isinstance(self.lighting, LightingOptions):
+            raise ValueError(f"lighting={self.lighting!r} but expected a LightingOptions")
+        for name, low in (
+            ("n_materials", 1),
+            ("max_iterations", 1),
+            ("lighting_rows", 0),
+            ("seed", 0),
+        ):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise ValueError(f"{name}={value!r} but expected an integer >= {low}")
+        for name in ("tol", "blend_l1", "reference_albedo", "specular_fraction"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise ValueError(f"{name}={value!r} but expected a number")
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name}={value!r} but expected a finite number >= 0")
+        if self.reference_albedo <= 0:
+            raise ValueError(f"{self.reference_albedo=} but expected > 0")
+        if not isinstance(self.chroma_weighted, bool):
+            raise ValueError(f"{self.chroma_weighted=} but expected a bool")
+
+
+def options_from_config(inverse: dict[str, Any], n_materials: int) -> InverseOptions:
+    """:class:`InverseOptions` from the workflow's ``inverse:`` block (flat keys, see schema)."""
+    cfg = dict(inverse)
+    lighting = LightingOptions(
+        smoothness=cfg.pop("smoothness", 1e-3),
+        irls=cfg.pop("irls", "l1"),
+        irls_iterations=cfg.pop("irls_iterations", 3),
+        tol=cfg.pop("qp_tol", 1e-10),
+        max_iter=cfg.pop("qp_max_iter", 200),
+    )
+    return InverseOptions(n_materials=n_materials, lighting=lighting, **cfg)
+
+
+@dataclass(frozen=True, kw_only=True)
+class SampleSet:
+    """The samples the inverse renderer fits, sorted by photo.
+
+    Attributes
+    ----------
+    vertex : ndarray of shape (P,), int
+    photo : ndarray of shape (P,), int
+        Non-decreasing photo index in ``[0, n_photos)``.
+    rgb : ndarray of shape (P, 3)
+        Linear radiance.
+    confidence : ndarray of shape (P,)
+        ``kappa >= 0``.
+    n_vertices, n_photos : int
+    """
+
+    vertex: np.ndarray
+    photo: np.ndarray
+    rgb: np.ndarray
+    confidence: np.ndarray
+    n_vertices: int
+    n_photos: int
+
+    def __post_init__(self) -> None:
+        p = self.vertex.shape[0]
+        shapes = (self.vertex.shape, self.photo.shape, self.rgb.shape, self.confidence.shape)
+        if shapes != ((p,), (p,), (p, 3), (p,)):
+            raise ValueError(
+                f"vertex, photo, rgb, confidence shapes {shapes} but expected "
+                "(P,), (P,), (P, 3), (P,)"
+            )
+        if p and (self.vertex.min() < 0 or self.vertex.max() >= self.n_vertices):
+            raise ValueError(f"vertex indices outside [0, {self.n_vertices})")
+        if p and (np.any(np.diff(self.photo) < 0) or self.photo.min() < 0):
+            raise ValueError("photo indices must be non-negative and sorted (non-decreasing)")
+        if p and self.photo.max() >= self.n_photos:
+            raise ValueError(f"photo indices outside [0, {self.n_photos})")
+        used = self.confidence > 0
+        if not np.all(np.isfinite(self.confidence)) or np.any(self.confidence < 0):
+            raise ValueError("confidence holds negative or non-finite values")
+        bad = int(np.count_nonzero(~np.isfinite(self.rgb[used])))
+        if bad:
+            raise ValueError(f"rgb holds {bad} NaN/Inf value(s) in samples of positive confidence")
+
+
+@dataclass(frozen=True, kw_only=True)
+class InverseResult:
+    """Result of :func:`invert`.
+
+    Attributes
+    ----------
+    light : ndarray of shape (I, n, n, 3), float64
+        Texel-mean radiance of each photo's world-frame octahedral map, in the gauge below.
+    c : ndarray of shape (M, B, 3)
+        Material coefficients (each material's largest is 1; ``c[m, 0]`` is its diffuse part).
+    beta : ndarray of shape (V, M)
+        Blending weights.
+    weights : ndarray of shape (V, B, 3)
+        Per-vertex basis weights ``beta c``; ``weights[:, 0]`` is the diffuse albedo.
+    observed : ndarray of shape (V,), bool
+        Vertices with a sample of positive confidence (the others have weights 0).
+    labels : ndarray of shape (V,), int
+        The initial HSV k-means segmentation (-1: not observed).
+    photo_rmse : ndarray of shape (I, 3)
+        RMS of ``prediction - observation`` over each photo's samples of positive confidence,
+        in the input's radiance units.
+    photo_rows : ndarray of shape (I,), int
+        Samples of each photo used by the lighting step.
+    iterations : int
+    converged : bool
+        The relative decrease fell below ``tol`` (else ``max_iterations`` was reached).
+    history : list of dict
+        Per outer iteration: ``objective`` (robust), ``rmse``, ``seconds`` per step.
+    lighting : list of dict
+        Per photo the last lighting solves' diagnostics (condition, KKT, lambda, rows, RMS).
+    gauge : dict
+        How the light/albedo scale was fixed.
+    seconds : dict of str to float
+    """
+
+    light: Float64Array
+    c: Float64Array
+    beta: Float64Array
+    weights: Float64Array
+    observed: np.ndarray
+    labels: np.ndarray
+    photo_rmse: Float64Array
+    photo_rows: np.ndarray
+    iterations: int
+    converged: bool
+    history: list[dict[str, Any]]
+    lighting: list[dict[str, Any]]
+    gauge: dict[str, Any]
+    seconds: dict[str, float]
+
+
+def photo_ranges(photo: np.ndarray, n_photos: int) -> list[slice]:
+    """Slices of each photo's samples in a photo-sorted sample array."""
+    bounds = np.searchsorted(photo, np.arange(n_photos + 1), side="left")
+    return [slice(int(bounds[i]), int(bounds[i + 1])) for i in range(n_photos)]
+
+
+def _lighting_subset(confidence: np.ndarray, limit: int, rng: np.random.Generator) -> np.ndarray:
+    used = np.flatnonzero(confidence > 0)
+    if limit and used.size > limit:
+        used = np.sort(rng.choice(used, size=limit, replace=False))
+    return used
+
+
+def _irls_all(
+    r: Float64Array, kappa: np.ndarray, y: np.ndarray, options: LightingOptions
+) -> tuple[Float64Array, Float64Array]:
+    """IRLS weights and robust losses of one photo's residuals (m, 3), per channel."""
+    used = kappa > 0
+    omega = np.zeros_like(r)
+    loss = np.zeros_like(r)
+    for ch in range(3):
+        eps = _epsilon(y[used, ch], options)
+        omega[:, ch] = irls_weights(r[:, ch], used, options, eps)
+        loss[:, ch] = robust_loss(r[:, ch], used, options, eps)
+    return omega, loss
+
+
+def _epsilon(y_used: np.ndarray, options: LightingOptions) -> float:
+    abs_y = np.abs(y_used)
+    typical = float(np.median(abs_y)) if abs_y.size else 1.0
+    typical = typical or (float(abs_y.max()) if abs_y.size else 1.0) or 1.0
+    return options.l1_epsilon * typical
+
+
+def invert(
+    transport: Transport,
+    samples: SampleSet,
+    options: InverseOptions | None = None,
+    *,
+    progress: Callable[[dict[str, Any]], None] | None = None,
+) -> InverseResult:
+    """Fit per-photo lighting and per-vertex reflectance to the samples.
+
+    Parameters
+    ----------
+    transport : Transport
+        Rows of every sample (same order as ``samples``), ``n_lobes`` basis BRDFs with the
+        Lambert BRDF first.
+    samples : SampleSet
+    options : InverseOptions, optional
+    progress : callable, optional
+        Called with each iteration's history entry.
+
+    Returns
+    -------
+    InverseResult
+
+    Raises
+    ------
+    ValueError
+        If the transport and samples disagree in size, no sample has positive confidence, or
+        a photo has none (its lighting would be undetermined; drop it first).
+    """
+    opts = InverseOptions() if options is None else options
+    t_start = time.perf_counter()
+    p_total = samples.vertex.shape[0]
+    if transport.n_samples != p_total:
+        raise ValueError(
+            f"transport has {transport.n_samples} samples but samples has {p_total}: expected "
+            "the transport of exactly these samples"
+        )
+    n = transport.resolution
+    n_b = transport.n_lobes
+    n_v = samples.n_vertices
+    n_i = samples.n_photos
+    kappa = samples.confidence.astype(np.float64)
+    used = kappa > 0
+    if not used.any():
+        raise ValueError("no sample has positive confidence: nothing to fit")
+    ranges = photo_ranges(samples.photo, n_i)
+    empty = [i for i, sl in enumerate(ranges) if not used[sl].any()]
+    if empty:
+        raise ValueError(
+            f"photos {empty} have no sample of positive confidence: their lighting is "
+            "undetermined (leave them out)"
+        )
+    vertex = samples.vertex.astype(np.intp)
+    # Work in units where the median observation is 1 (ALGORITHMS.md 8.4); undone at the end.
+    y_scale = float(np.median(samples.rgb[used])) or float(np.abs(samples.rgb[used]).max()) or 1.0
+    y = np.where(used[:, None], samples.rgb / y_scale, 0.0).astype(np.float64)
+    rng = np.random.default_rng(opts.seed)
+    per_photo = [transport.subset(sl) for sl in ranges]
+    subsets = [_lighting_subset(kappa[sl], opts.lighting_rows, rng) for sl in ranges]
+    light_rows = [
+        t if len(sub) == t.n_samples else t.subset(sub)
+        for t, sub in zip(per_photo, subsets, strict=True)
+    ]
+    seconds = {"init": 0.0, "lighting": 0.0, "basis": 0.0, "blending": 0.0, "materials": 0.0}
+
+    # ---- initialisation (ALGORITHMS.md 5.7) ---------------------------------------------
+    t0 = time.perf_counter()
+    colours, valid = refl.vertex_mean_colours(vertex, y, kappa, n_v)
+    labels, _, cluster_colours = refl.hsv_kmeans_init(
+        colours, valid, opts.n_materials, seed=opts.seed, chroma_weighted=opts.chroma_weighted
+    )
+    ones_hat = haar2d(np.ones((1, n, n)))[0]
+    unit_light = np.repeat(ones_hat[:, :, None], 3, axis=2)
+    lambert = np.zeros(n_v)
+    np.maximum.at(lambert, vertex, transport.basis_radiance(unit_light)[:, 0, 0])
+    c, beta = refl.initial_materials(
+        labels,
+        cluster_colours,
+        np.pi * lambert,
+        basis_size=n_b,
+        specular_fraction=opts.specular_fraction,
+    )
+    observed = valid.copy()
+    light = np.zeros((n_i, n, n, 3))
+    seconds["init"] = time.perf_counter() - t0
+    log.info(
+        "inverse: %d samples, %d vertices (%d observed), %d photos, n = %d, %d lobes, "
+        "%d materials from k-means",
+        p_total,
+        n_v,
+        int(observed.sum()),
+        n_i,
+        n,
+        n_b,
+        c.shape[0],
+    )
+
+    history: list[dict[str, Any]] = []
+    diagnostics: list[dict[str, Any]] = [{} for _ in range(n_i)]
+    total_scale = np.ones(3)
+    weights_pc = np.zeros((p_total, 3))
+    a = np.zeros((p_total, n_b, 3), dtype=np.float32)
+    previous = math.inf
+    converged = False
+    iteration = 0
+    for iteration in range(1, opts.max_iterations + 1):
+        t_it = time.perf_counter()
+        w = refl.vertex_weights(beta, c)
+        step_seconds: dict[str, float] = {}
+
+        # ---- A: lighting, per photo and channel -----------------------------------------
+        t0 = time.perf_counter()
+        for i, sl in enumerate(ranges):
+            sub = subsets[i]
+            rows_t = light_rows[i]
+            v_sub = vertex[sl][sub]
+            k_sub = kappa[sl][sub]
+            y_sub = y[sl][sub]
+            results: list[LightingResult] = []
+            for ch in range(3):
+                rows = rows_t.combined(w[v_sub, :, ch])
+                res = solve_lighting(
+                    rows,
+                    y_sub[:, ch],
+                    k_sub,
+                    n,
+                    opts.lighting,
+                    x0=light[i, :, :, ch],
+                    transform="haar",
+                    estimate_condition=iteration == 1,
+                )
+                light[i, :, :, ch] = res.light
+                results.append(res)
+            diagnostics[i] = {
+                "rows": len(sub),
+                "condition": [r.condition for r in results]
+                if iteration == 1
+                else diagnostics[i].get("condition"),
+                "kkt": [r.kkt for r in results],
+                "lambda": [r.lambda_ for r in results],
+                "qp_iterations": [list(r.iterations) for r in results],
+                "residual_rms": [r.residual_rms * y_scale for r in results],
+            }
+        step_seconds["lighting"] = time.perf_counter() - t0
+
+        # ---- basis radiance and IRLS weights of every sample ----------------------------
+        t0 = time.perf_counter()
+        objective = 0.0
+        for i, sl in enumerate(ranges):
+            light_hat = haar2d(light[i].transpose(2, 0, 1)).transpose(1, 2, 0)
+            a[sl] = per_photo[i].basis_radiance(light_hat)
+            r = np.einsum("pbc,pbc->pc", a[sl], w[vertex[sl]]) - y[sl]
+            omega, _ = _irls_all(r, kappa[sl], y[sl], opts.lighting)
+            weights_pc[sl] = kappa[sl, None] * omega
+        step_seconds["basis"] = time.perf_counter() - t0
+
+        # ---- B1, B2, B3: reflectance and gauge ------------------------------------------
+        t0 = time.perf_counter()
+        blend = refl.solve_blending(a, y, weights_pc, vertex, c, n_v, l1=opts.blend_l1, beta0=beta)
+        beta = blend.beta
+        step_seconds["blending"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        c, _ = refl.solve_materials(a, y, weights_pc, vertex, beta, n_materials=c.shape[0])
+        c, beta, scale = refl.fix_gauge(
+            c, beta, reference_albedo=opts.reference_albedo, valid=observed & blend.valid
+        )
+        c, beta = refl.renormalise(c, beta)
+        light /= scale[None, None, None, :]
+        a /= scale[None, None, :].astype(np.float32)
+        total_scale *= scale
+        step_seconds["materials"] = time.perf_counter() - t0
+
+        # ---- objective ------------------------------------------------------------------
+        w = refl.vertex_weights(beta, c)
+        sq = 0.0
+        for sl in ranges:
+            r = np.einsum("pbc,pbc->pc", a[sl], w[vertex[sl]]) - y[sl]
+            _, loss = _irls_all(r, kappa[sl], y[sl], opts.lighting)
+            objective += float(np.sum(kappa[sl, None] * loss))
+            sq += float(np.sum((r[used[sl]]) ** 2))
+        rmse = math.sqrt(sq / (3 * int(used.sum()))) * y_scale
+        for key, value in step_seconds.items():
+            seconds[key] += value
+        entry = {
+            "iteration": iteration,
+            "objective": objective,
+            "rmse": rmse,
+            "seconds": {k: round(v, 3) for k, v in step_seconds.items()},
+            "total_seconds": round(time.perf_counter() - t_it, 3),
+        }
+        history.append(entry)
+        log.info(
+            "iteration %d: robust objective %.6g, RMSE %.4g, %.1f s (%s)",
+            iteration,
+            objective,
+            rmse,
+            entry["total_seconds"],
+            ", ".join(f"{k} {v:.1f}" for k, v in step_seconds.items()),
+        )
+        if progress is not None:
+            progress(entry)
+        if math.isfinite(previous) and previous > 0:
+            decrease = (previous - objective) / previous
+            if 0 <= decrease < opts.tol:
+                converged = True
+                break
+            if decrease < 0:
+                log.warning(
+                    "iteration %d: the robust objective rose by %.2g %% (IRLS reweighting)",
+                    iteration,
+                    -100 * decrease,
+                )
+        previous = objective
+
+    w = refl.vertex_weights(beta, c)
+    observed = observed & (beta > 0).any(axis=1)
+    photo_rmse = np.zeros((n_i, 3))
+    for i, sl in enumerate(ranges):
+        r = np.einsum("pbc,pbc->pc", a[sl], w[vertex[sl]]) - y[sl]
+        photo_rmse[i] = np.sqrt(np.mean(r[used[sl]] ** 2, axis=0)) * y_scale
+    seconds["total"] = time.perf_counter() - t_start
+    gauge = {
+        "convention": (
+            "mean diffuse albedo (Lambert weight) over the observed vertices equals "
+            f"{opts.reference_albedo} in every channel; lighting carries the rest"
+        ),
+        "reference_albedo": opts.reference_albedo,
+        "light_scale_applied": total_scale.tolist(),
+        "observation_scale": y_scale,
+    }
+    return InverseResult(
+        light=light * y_scale,
+        c=c,
+        beta=beta,
+        weights=w,
+        observed=observed,
+        labels=labels,
+        photo_rmse=photo_rmse,
+        photo_rows=np.array([len(s) for s in subsets]),
+        iterations=iteration,
+        converged=converged,
+        history=history,
+        lighting=diagnostics,
+        gauge=gauge,
+        seconds=seconds,
+    )
+
+
+def run_relight(
+    *,
+    mesh: str | Path,
+    samples: str | Path,
+    transport: str | Path,
+    basis: BRDFBasis,
+    options: InverseOptions,
+    model_out: str | Path,
+    materials_out: str | Path,
+    metrics_out: str | Path,
+) -> InverseResult:
+    """The ``relight`` stage: read the inputs, :func:`invert`, write the model and metrics.
+
+    Writes ``model.npz`` (:class:`relight.model.RelightModel`), ``materials.ply`` (the mesh
+    with per-vertex linear diffuse albedo ``albedo_r/g/b``, basis weights ``w_<lobe>_<c>``,
+    blending weights ``beta_<m>``, ``observed``, and sRGB colours of the albedo for viewers;
+    unobserved vertices are filled from their neighbours) and ``metrics.json`` (per-photo
+    RMSE, iterations, history, timings, the scale convention), each atomically.
+    """
+    from relight.imageio import atomic_path
+    from relight.linearise import linear_to_srgb
+    from relight.mesh import load_mesh, save_mesh_ply
+    from relight.model import RelightModel, fill_unobserved
+    from relight.samples import load_samples
+
+    mesh_ = load_mesh(mesh)
+    data = load_samples(samples)
+    rows = Transport.load(transport)
+    if rows.n_lobes != len(basis):
+        raise ValueError(
+            f"{transport} has {rows.n_lobes} basis BRDFs but the scene's basis has "
+            f"{len(basis)} ({', '.join(basis.names)}): rerun the transport rule"
+        )
+    index = rows.sample_index
+    if index is None:
+        raise ValueError(f"{transport}: no sample_index (not written by the transport rule)")
+    names = [str(x) for x in data["photo_names"]]
+    photo = data["photo"][index].astype(np.int64)
+    present = np.unique(photo)
+    remap = np.full(len(names), -1, dtype=np.int64)
+    remap[present] = np.arange(len(present))
+    dropped = [names[i] for i in range(len(names)) if remap[i] < 0]
+    if dropped:
+        log.warning("photos without a usable sample are left out: %s", dropped)
+    sample_set = SampleSet(
+        vertex=data["vertex"][index].astype(np.int64),
+        photo=remap[photo],
+        rgb=data["rgb"][index].astype(np.float64),
+        confidence=data["confidence"][index].astype(np.float64),
+        n_vertices=mesh_.n_vertices,
+        n_photos=len(present),
+    )
+    result = invert(rows, sample_set, options)
+    kept = [names[i] for i in present]
+    model = RelightModel(
+        light=result.light,
+        photo_names=kept,
+        weights=result.weights,
+        c=result.c,
+        beta=result.beta,
+        observed=result.observed,
+        basis=basis,
+        gauge=result.gauge,
+    )
+    model.save(model_out)
+
+    filled = fill_unobserved(mesh_.faces, result.weights, result.observed)
+    extra: dict[str, np.ndarray] = {}
+    for ch, key in enumerate("rgb"):
+        extra[f"albedo_{key}"] = filled[:, 0, ch]
+    for b, lobe in enumerate(basis.names):
+        for ch, key in enumerate("rgb"):
+            extra[f"w_{lobe}_{key}"] = filled[:, b, ch]
+    for m in range(result.beta.shape[1]):
+        extra[f"beta_{m}"] = result.beta[:, m]
+    extra["observed"] = result.observed.astype(np.float32)
+    colours = linear_to_srgb(np.clip(filled[:, 0, :], 0.0, 1.0).astype(np.float32))
+    save_mesh_ply(materials_out, mesh_, colors=colours, extra=extra)
+
+    metrics = {
+        "photos": {
+            name: {
+                "rmse": result.photo_rmse[k].tolist(),
+                "rmse_mean": float(result.photo_rmse[k].mean()),
+                "lighting_rows": int(result.photo_rows[k]),
+                "lighting": result.lighting[k],
+            }
+            for k, name in enumerate(kept)
+        },
+        "photos_left_out": dropped,
+        "rmse_mean": float(result.photo_rmse.mean()),
+        "rmse_units": "linear radiance of the input photos (after linearisation)",
+        "iterations": result.iterations,
+        "converged": result.converged,
+        "history": result.history,
+        "n_samples": len(index),
+        "n_vertices": mesh_.n_vertices,
+        "n_observed_vertices": int(result.observed.sum()),
+        "n_materials": int(result.c.shape[0]),
+        "basis": list(basis.names),
+        "materials": result.c.tolist(),
+        "resolution": rows.resolution,
+        "keep": rows.keep,
+        "gauge": result.gauge,
+        "seconds": {k: round(v, 3) for k, v in result.seconds.items()},
+        "options": _options_dict(options),
+    }
+    with atomic_path(metrics_out) as tmp:
+        Path(tmp).write_text(json.dumps(metrics, indent=2) + "\n")
+    return result
+
+
+def _options_dict(options: InverseOptions) -> dict[str, Any]:
+    from dataclasses import asdict
+
+    out = asdict(options)
+    out["lighting"] = {
+        k: str(v) if isinstance(v, enum.Enum) else v for k, v in out["lighting"].items()
+    }
+    return out

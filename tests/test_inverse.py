@@ -1,0 +1,283 @@
+"""The inverse renderer: transport layout, the Haar-domain lighting solve, the alternation."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from relight.brdf import BRDFBasis, Lambert, Phong, default_basis
+from relight.haar import haar2d, haar_matrix
+from relight.inverse import (
+    InverseOptions,
+    SampleSet,
+    invert,
+    options_from_config,
+    photo_ranges,
+)
+from relight.lighting import IRLS, LightingOptions, robust_loss, solve_lighting
+from relight.metrics import psnr_hdr
+from relight.model import RelightModel, basis_from_config, basis_from_spec, basis_to_spec
+from relight.transport import Transport, TransportOptions, assemble_transport
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def _views_around(rng: np.random.Generator, normals: np.ndarray) -> np.ndarray:
+    """Unit view directions within about 40 degrees of each normal."""
+    t = rng.normal(size=normals.shape)
+    t -= np.einsum("ij,ij->i", t, normals)[:, None] * normals
+    t /= np.maximum(1.0, np.linalg.norm(t, axis=1, keepdims=True))
+    return _unit(normals + 0.8 * t)
+
+
+def _light(rng: np.random.Generator, n: int) -> np.ndarray:
+    """A smooth positive world map (n, n, 3): ambient plus one broad coloured lobe."""
+    from relight.sphere import oct_texel_directions
+
+    dirs = oct_texel_directions(n)
+    sun = _unit(rng.normal(size=3) + np.array([0, 0, 1.0]))
+    lobe = np.maximum(dirs @ sun, 0.0) ** 8
+    colour = rng.uniform(0.6, 1.0, size=3)
+    return 0.2 + 3.0 * lobe[..., None] * colour
+
+
+@pytest.fixture(scope="module")
+def problem():
+    """Samples rendered by the model itself: 2 materials, 8 photos, n = 8."""
+    rng = np.random.default_rng(11)
+    n, n_v, n_i = 8, 240, 8
+    normals = _unit(rng.normal(size=(n_v, 3)))
+    material = (normals[:, 0] > 0).astype(int)
+    c_true = np.zeros((2, 3, 3))
+    c_true[0, 0] = [0.8, 0.25, 0.15]
+    c_true[1, 0] = [0.15, 0.35, 0.8]
+    c_true[1, 1] = 0.3
+    texture = rng.uniform(0.7, 1.3, size=n_v)
+    w_true = c_true[material] * texture[:, None, None]
+    vertex, photo, views = [], [], []
+    for i in range(n_i):
+        seen = np.sort(rng.choice(n_v, size=180, replace=False))
+        vertex.append(seen)
+        photo.append(np.full(len(seen), i))
+        views.append(_views_around(rng, normals[seen]))
+    vertex_a = np.concatenate(vertex)
+    photo_a = np.concatenate(photo)
+    views_a = np.concatenate(views)
+    vis = np.ones((len(vertex_a), n, n), np.float32)
+    basis = default_basis()
+    transport = assemble_transport(
+        basis,
+        normals[vertex_a],
+        views_a,
+        lambda s: vis[s],
+        TransportOptions(resolution=n, keep=n * n),
+    )
+    lights = np.stack([_light(rng, n) for _ in range(n_i)])
+    rgb = np.zeros((len(vertex_a), 3))
+    for i, sl in enumerate(photo_ranges(photo_a, n_i)):
+        hat = haar2d(lights[i].transpose(2, 0, 1)).transpose(1, 2, 0)
+        rgb[sl] = transport.subset(sl).radiance(hat, w_true[vertex_a[sl]])
+    samples = SampleSet(
+        vertex=vertex_a,
+        photo=photo_a,
+        rgb=rgb,
+        confidence=np.ones(len(vertex_a)),
+        n_vertices=n_v,
+        n_photos=n_i,
+    )
+    return {"transport": transport, "samples": samples, "w_true": w_true, "lights": lights}
+
+
+class TestTransportLayout:
+    def test_rows_combined_and_subset_agree(self, problem):
+        t: Transport = problem["transport"]
+        rng = np.random.default_rng(0)
+        w = rng.uniform(size=(t.n_samples, t.n_lobes))
+        dense = t.combined(w).toarray()
+        expected = sum(w[:, b : b + 1] * t.rows[b].toarray() for b in range(t.n_lobes))
+        np.testing.assert_allclose(dense, expected, rtol=1e-5, atol=1e-7)
+        idx = np.array([3, 7, 100])
+        np.testing.assert_array_equal(
+            t.subset(idx).matrix.toarray(),
+            t.matrix[(idx[:, None] * t.n_lobes + np.arange(t.n_lobes)).ravel()].toarray(),
+        )
+        view = t.subset(slice(10, 20))
+        np.testing.assert_array_equal(
+            view.matrix.toarray(), t.matrix[10 * t.n_lobes : 20 * t.n_lobes].toarray()
+        )
+
+    def test_save_load_round_trip(self, problem, tmp_path):
+        t: Transport = problem["transport"]
+        index = np.arange(t.n_samples) * 2
+        Transport(t.resolution, t.keep, t.n_lobes, t.matrix, sample_index=index).save(
+            tmp_path / "t.npz"
+        )
+        back = Transport.load(tmp_path / "t.npz")
+        assert (back.resolution, back.keep, back.n_lobes) == (t.resolution, t.keep, t.n_lobes)
+        assert (back.matrix != t.matrix).nnz == 0
+        np.testing.assert_array_equal(back.sample_index, index)
+
+    def test_rejects_wrong_shapes(self, problem):
+        t: Transport = problem["transport"]
+        with pytest.raises(ValueError, match=r"expected \(k \* 3, 64\)"):
+            Transport(8, 64, 3, sp.csr_matrix((10, 64)))
+        with pytest.raises(ValueError, match="expected"):
+            t.combined(np.ones((t.n_samples, 2)))
+
+    def test_load_rejects_other_files(self, tmp_path):
+        np.savez(tmp_path / "x.npz", a=np.zeros(3))
+        with pytest.raises(ValueError, match="not a transport file"):
+            Transport.load(tmp_path / "x.npz")
+
+
+class TestHaarDomainLighting:
+    def test_transform_gives_the_pixel_solution(self):
+        rng = np.random.default_rng(3)
+        n = 8
+        pixel_rows = rng.uniform(size=(300, n * n))
+        truth = rng.uniform(0.5, 2.0, size=n * n)
+        y = pixel_rows @ truth + 0.01 * rng.normal(size=300)
+        hmat = haar_matrix(n)
+        haar_rows = pixel_rows @ hmat.T  # each row's Haar coefficients
+        opts = LightingOptions(irls="l1", irls_iterations=2)
+        a = solve_lighting(pixel_rows, y, np.ones(300), n, opts)
+        b = solve_lighting(sp.csr_matrix(haar_rows), y, np.ones(300), n, opts, transform=hmat)
+        c = solve_lighting(sp.csr_matrix(haar_rows), y, np.ones(300), n, opts, transform="haar")
+        for other in (b, c):
+            np.testing.assert_allclose(other.light, a.light, rtol=1e-7, atol=1e-9)
+            np.testing.assert_allclose(other.weights, a.weights, rtol=1e-6)
+
+    def test_transform_shape_is_checked(self):
+        with pytest.raises(ValueError, match=r"transform.shape=\(4, 4\)"):
+            solve_lighting(np.ones((5, 16)), np.ones(5), np.ones(5), 4, transform=np.eye(4))
+        with pytest.raises(ValueError, match="expected 'haar'"):
+            solve_lighting(np.ones((5, 16)), np.ones(5), np.ones(5), 4, transform="dct")
+
+
+class TestRobustLoss:
+    def test_losses_and_their_weights(self):
+        r = np.array([-3.0, -0.1, 0.0, 0.2, 5.0])
+        used = np.array([True, True, True, True, False])
+        l1 = robust_loss(r, used, LightingOptions(irls="l1"), 0.01)
+        np.testing.assert_allclose(l1[:4], np.sqrt(r[:4] ** 2 + 1e-4) - 0.01)
+        assert l1[4] == 0
+        none = robust_loss(r, used, LightingOptions(irls=IRLS.NONE), 0.01)
+        np.testing.assert_allclose(none[:4], 0.5 * r[:4] ** 2)
+        huber = robust_loss(r, used, LightingOptions(irls="huber", huber_k=1.0), 0.01)
+        assert huber[0] < 0.5 * 9.0  # linear beyond delta
+
+
+class TestInvert:
+    def test_recovers_a_self_rendered_scene(self, problem):
+        opts = InverseOptions(
+            n_materials=2,
+            max_iterations=40,
+            tol=1e-7,
+            lighting=LightingOptions(smoothness=1e-6, irls="none"),
+            blend_l1=1e-6,
+        )
+        res = invert(problem["transport"], problem["samples"], opts)
+        y = problem["samples"].rgb
+        assert np.all(np.isfinite(res.light)) and np.all(np.isfinite(res.weights))
+        assert res.history[-1]["rmse"] < 0.01 * y.mean(), res.history[-1]
+        assert res.history[-1]["objective"] < 0.01 * res.history[0]["objective"]
+        albedo = psnr_hdr(res.weights[:, 0], problem["w_true"][:, 0], scale=True)
+        assert albedo > 30.0, albedo
+        # the gauge: mean diffuse albedo 0.5 in every channel over the observed vertices
+        np.testing.assert_allclose(res.weights[res.observed, 0].mean(axis=0), 0.5, rtol=1e-6)
+        assert np.all(res.light >= 0)
+
+    def test_rejects_mismatched_inputs(self, problem):
+        s: SampleSet = problem["samples"]
+        small = SampleSet(
+            vertex=s.vertex[:10],
+            photo=s.photo[:10],
+            rgb=s.rgb[:10],
+            confidence=s.confidence[:10],
+            n_vertices=s.n_vertices,
+            n_photos=1,
+        )
+        with pytest.raises(ValueError, match="transport has"):
+            invert(problem["transport"], small)
+
+    def test_photo_without_samples_is_an_error(self, problem):
+        s: SampleSet = problem["samples"]
+        conf = s.confidence.copy()
+        conf[s.photo == 2] = 0.0
+        bad = SampleSet(
+            vertex=s.vertex,
+            photo=s.photo,
+            rgb=s.rgb,
+            confidence=conf,
+            n_vertices=s.n_vertices,
+            n_photos=s.n_photos,
+        )
+        with pytest.raises(ValueError, match=r"photos \[2\] have no sample"):
+            invert(problem["transport"], bad)
+
+    def test_sample_set_checks(self):
+        with pytest.raises(ValueError, match="sorted"):
+            SampleSet(
+                vertex=np.zeros(3, int),
+                photo=np.array([1, 0, 0]),
+                rgb=np.ones((3, 3)),
+                confidence=np.ones(3),
+                n_vertices=1,
+                n_photos=2,
+            )
+        with pytest.raises(ValueError, match="NaN"):
+            SampleSet(
+                vertex=np.zeros(2, int),
+                photo=np.zeros(2, int),
+                rgb=np.array([[1.0, np.nan, 1.0], [1, 1, 1]]),
+                confidence=np.ones(2),
+                n_vertices=1,
+                n_photos=1,
+            )
+
+    def test_options_from_config(self):
+        opts = options_from_config(
+            {"max_iterations": 3, "smoothness": 1e-4, "irls": "huber", "qp_tol": 1e-9}, 4
+        )
+        assert opts.n_materials == 4 and opts.max_iterations == 3
+        assert opts.lighting.smoothness == 1e-4 and opts.lighting.irls is IRLS.HUBER
+        with pytest.raises(ValueError, match="max_iterations"):
+            InverseOptions(max_iterations=0)
+
+
+class TestModelFile:
+    def test_basis_spec_round_trip(self):
+        basis = BRDFBasis((Lambert(), Phong(50.0), Phong(500.0)))
+        spec = basis_to_spec(basis)
+        assert json.loads(json.dumps(spec)) == spec
+        assert basis_from_spec(spec).names == basis.names
+        assert basis_from_config({"basis": "phong", "exponents": [20]}).names == (
+            "lambert",
+            "phong_n20",
+        )
+        with pytest.raises(ValueError, match="merl_fits"):
+            basis_from_config({"basis": "merl"})
+
+    def test_model_round_trip(self, tmp_path):
+        rng = np.random.default_rng(2)
+        model = RelightModel(
+            light=rng.uniform(size=(2, 8, 8, 3)),
+            photo_names=["a.png", "b.png"],
+            weights=rng.uniform(size=(5, 3, 3)),
+            c=rng.uniform(size=(2, 3, 3)),
+            beta=rng.uniform(size=(5, 2)),
+            observed=np.array([True, True, False, True, True]),
+            basis=default_basis(),
+            gauge={"reference_albedo": 0.5},
+        )
+        model.save(tmp_path / "m.npz")
+        back = RelightModel.load(tmp_path / "m.npz")
+        np.testing.assert_allclose(back.light_of("b"), model.light[1], rtol=1e-6)
+        assert back.basis.names == model.basis.names and back.gauge == model.gauge
+        with pytest.raises(KeyError, match="no photo 'c'"):
+            back.light_of("c")
