@@ -80,6 +80,10 @@ class SyntheticOptions:
         Icosphere subdivisions of the procedural mesh (5 gives 10242 vertices).
     n_photos, width, height : int
         Number and size of the photos.
+    n_test_photos : int
+        Held-out photos from other viewpoints under other lights, always linear EXR, written to
+        ``test/`` and never fitted (the evaluation's test set). Drawn from their own random
+        stream, so the training photos do not depend on this number.
     fov_deg : float
         Horizontal field of view.
     elevation_deg : tuple of float
@@ -112,6 +116,7 @@ class SyntheticOptions:
     up_axis: str = "z"
     subdivisions: int = 5
     n_photos: int = 12
+    n_test_photos: int = 0
     width: int = 256
     height: int = 256
     fov_deg: float = 40.0
@@ -140,6 +145,8 @@ class SyntheticOptions:
         for name in ("n_photos", "width", "height", "spp", "envmap_height", "max_depth"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}={getattr(self, name)} but expected >= 1")
+        if int(self.n_test_photos) < 0:
+            raise ValueError(f"{self.n_test_photos=} but expected >= 0")
         if min(self.width, self.height) < 16:
             raise ValueError(f"{self.width=}, {self.height=} but expected at least 16 px")
         if not 0 < self.fov_deg < 170:
@@ -167,6 +174,10 @@ class SyntheticOptions:
     def photo_names(self) -> list[str]:
         """File names of the photos, known before rendering."""
         return [f"view_{k:03d}{self.photo_suffix}" for k in range(self.n_photos)]
+
+    def test_photo_names(self) -> list[str]:
+        """File names of the held-out photos (always linear EXR)."""
+        return [f"test_{k:03d}.exr" for k in range(self.n_test_photos)]
 
 
 # --------------------------------------------------------------------------------------------
@@ -257,16 +268,27 @@ def _look_at(centre: np.ndarray, target: np.ndarray) -> np.ndarray:
     return np.concatenate([rot, (-rot @ centre)[:, None]], axis=1)
 
 
-def _cameras(options: SyntheticOptions, rng: np.random.Generator) -> list[View]:
+def _cameras(
+    options: SyntheticOptions,
+    rng: np.random.Generator,
+    names: Sequence[str] | None = None,
+    phase: float = 0.0,
+) -> list[View]:
+    """Cameras on a ring around the object, one per name (default: the training photos).
+
+    ``phase`` (in strata) shifts both the azimuth and the elevation strata; the held-out
+    cameras use 0.5.
+    """
+    names = options.photo_names() if names is None else list(names)
     focal = 0.5 * options.width / math.tan(math.radians(options.fov_deg) / 2)
     half_fov = math.atan(0.5 * min(options.width, options.height) / focal)
     distance = 1.15 / math.sin(half_fov)  # unit bounding sphere fits with a margin
     lo, hi = (math.radians(a) for a in options.elevation_deg)
     views = []
-    for k, name in enumerate(options.photo_names()):
-        azimuth = 2 * math.pi * (k + rng.uniform(-0.3, 0.3)) / options.n_photos
+    for k, name in enumerate(names):
+        azimuth = 2 * math.pi * (k + phase + rng.uniform(-0.3, 0.3)) / len(names)
         # stratified elevations, shuffled by the golden ratio so neighbours differ
-        frac = ((k * 0.618034) % 1.0 + rng.uniform(-0.1, 0.1)) % 1.0
+        frac = ((k * 0.618034 + phase) % 1.0 + rng.uniform(-0.1, 0.1)) % 1.0
         elevation = lo + (hi - lo) * frac
         centre = distance * np.array(
             [
@@ -329,8 +351,10 @@ def _rotate_envmap_z(env: np.ndarray, azimuth: float, height: int) -> np.ndarray
 
 
 def _envmaps(
-    options: SyntheticOptions, base: Path, rng: np.random.Generator
+    options: SyntheticOptions, base: Path, rng: np.random.Generator, count: int | None = None
 ) -> list[tuple[np.ndarray, dict[str, Any]]]:
+    """``count`` lights (default one per training photo): rotated probes or skies with a sun."""
+    count = options.n_photos if count is None else count
     probes = []
     for entry in options.envmaps:
         path = Path(entry) if Path(entry).is_absolute() else base / entry
@@ -339,7 +363,7 @@ def _envmaps(
             raise ValueError(f"{path}: a light probe must be linear HDR (.hdr or .exr)")
         probes.append((path, photo.pixels))
     out = []
-    for k in range(options.n_photos):
+    for k in range(count):
         azimuth = float(rng.uniform(0, 2 * math.pi))
         if probes:
             path, pixels = probes[k % len(probes)]
@@ -738,46 +762,25 @@ def _coverage_masks(mesh: Mesh, view: View, caster: RayCaster, supersample: int 
     return np.asarray(hit.mean(axis=(1, 3)), dtype=np.float32)
 
 
-def generate_scene(
-    options: SyntheticOptions, out_dir: str | Path, *, base_dir: str | Path = "."
-) -> dict[str, Any]:
-    """Render a synthetic scene with ground truth into ``out_dir``.
+def _render_photos(
+    mesh: Mesh,
+    albedo: np.ndarray,
+    lobe_weights: np.ndarray,
+    views: Sequence[View],
+    lights: Sequence[tuple[np.ndarray, dict[str, Any]]],
+    options: SyntheticOptions,
+    out: Path,
+    *,
+    photo_format: str,
+    seed_offset: int,
+) -> list[dict[str, Any]]:
+    """Render, expose and write one photo per view; return their manifest entries.
 
-    Writes ``photos/``, ``masks/``, ``sparse/`` (COLMAP text model of the true cameras),
-    ``envmaps/<photo stem>.exr`` (true lat-long maps, exposure included), ``mesh.ply``,
-    ``truth.npz`` (albedo, lobe weights and exponents, material index per vertex) and
-    ``manifest.json``, each file atomically.
-
-    Parameters
-    ----------
-    options : SyntheticOptions
-    out_dir : path
-    base_dir : path
-        Folder that relative mesh and probe paths are resolved against.
-
-    Returns
-    -------
-    dict
-        The manifest.
+    Writes ``out/photos/<name>``, ``out/masks/<stem>.png`` and ``out/envmaps/<stem>.exr``.
+    Photo k is rendered with Mitsuba seed ``options.seed * 1000 + seed_offset + k``. Entry
+    paths are relative to ``out``.
     """
-    start = time.perf_counter()
-    out = Path(out_dir)
-    base = Path(base_dir)
-    rng = np.random.default_rng(options.seed)
-    if options.mesh == "procedural":
-        raw_v, raw_f = procedural_mesh(options.subdivisions, options.seed)
-        vertices = _normalise_geometry(raw_v, "z")
-    else:
-        path = Path(options.mesh) if Path(options.mesh).is_absolute() else base / options.mesh
-        loaded = load_mesh(path)
-        raw_f = loaded.faces
-        vertices = _normalise_geometry(loaded.vertices, options.up_axis)
-    mesh = make_mesh(vertices, raw_f, source="synthetic mesh")
-    material, albedo, lobe_weights = _materials(mesh.vertices, options, rng)
-    views = _cameras(options, rng)
-    lights = _envmaps(options, base, rng)
     caster = RayCaster(mesh.vertices, mesh.faces)
-
     (out / "photos").mkdir(parents=True, exist_ok=True)
     photos = []
     for k, (view, (env, info)) in enumerate(zip(views, lights, strict=True)):
@@ -792,7 +795,7 @@ def generate_scene(
             spp=options.spp,
             max_depth=options.max_depth,
         )
-        image = render(scene, seed=options.seed * 1000 + k)
+        image = render(scene, seed=options.seed * 1000 + seed_offset + k)
         coverage = _coverage_masks(mesh, view, caster)
         mask = coverage >= 0.5
         peak = image.max(axis=2)[mask]
@@ -800,7 +803,7 @@ def generate_scene(
         exposure = 1.0 / max(level, 1e-12)
         image *= exposure
         stem = Path(view.name).stem
-        if options.format == "png":
+        if photo_format == "png":
             encoded = linear_to_srgb(np.clip(image, 0.0, 1.0))
             write_png(out / "photos" / view.name, np.round(encoded * 255.0).astype(np.uint8))
         else:
@@ -822,6 +825,94 @@ def generate_scene(
         log.info(
             "rendered %s (%d/%d) in %.1f s", view.name, k + 1, len(views), time.perf_counter() - t0
         )
+    return photos
+
+
+def generate_scene(
+    options: SyntheticOptions, out_dir: str | Path, *, base_dir: str | Path = "."
+) -> dict[str, Any]:
+    """Render a synthetic scene with ground truth into ``out_dir``.
+
+    Writes ``photos/``, ``masks/``, ``sparse/`` (COLMAP text model of the true cameras),
+    ``envmaps/<photo stem>.exr`` (true lat-long maps, exposure included), ``mesh.ply``,
+    ``truth.npz`` (albedo, lobe weights and exponents, material index per vertex) and
+    ``manifest.json``, each file atomically. The held-out set goes to ``test/`` with the same
+    layout (``test/photos/test_XXX.exr`` linear, ``test/masks/``, ``test/envmaps/``,
+    ``test/sparse/``); its folders exist, empty, when ``n_test_photos`` is 0.
+
+    Parameters
+    ----------
+    options : SyntheticOptions
+    out_dir : path
+    base_dir : path
+        Folder that relative mesh and probe paths are resolved against.
+
+    Returns
+    -------
+    dict
+        The manifest; ``"test_photos"`` lists the held-out photos (paths relative to
+        ``out_dir``).
+
+    Notes
+    -----
+    The held-out cameras and lights come from their own random stream, seeded by
+    ``(seed, 1)``: the training photos are the same whatever ``n_test_photos`` is. Their
+    cameras form a ring of their own (``n_test_photos`` azimuth strata turned by half a stratum,
+    the elevation strata shifted by half, their own jitter), and their lights are new draws
+    (other probe azimuths, other sun directions).
+    """
+    start = time.perf_counter()
+    out = Path(out_dir)
+    base = Path(base_dir)
+    rng = np.random.default_rng(options.seed)
+    if options.mesh == "procedural":
+        raw_v, raw_f = procedural_mesh(options.subdivisions, options.seed)
+        vertices = _normalise_geometry(raw_v, "z")
+    else:
+        path = Path(options.mesh) if Path(options.mesh).is_absolute() else base / options.mesh
+        loaded = load_mesh(path)
+        raw_f = loaded.faces
+        vertices = _normalise_geometry(loaded.vertices, options.up_axis)
+    mesh = make_mesh(vertices, raw_f, source="synthetic mesh")
+    material, albedo, lobe_weights = _materials(mesh.vertices, options, rng)
+    views = _cameras(options, rng)
+    lights = _envmaps(options, base, rng)
+    test_rng = np.random.default_rng((options.seed, 1))
+    test_views = _cameras(options, test_rng, options.test_photo_names(), phase=0.5)
+    test_lights = _envmaps(options, base, test_rng, count=options.n_test_photos)
+
+    photos = _render_photos(
+        mesh,
+        albedo,
+        lobe_weights,
+        views,
+        lights,
+        options,
+        out,
+        photo_format=options.format,
+        seed_offset=0,
+    )
+    test_dir = out / "test"
+    for sub in ("photos", "masks", "envmaps", "sparse"):
+        (test_dir / sub).mkdir(parents=True, exist_ok=True)
+    test_photos = _render_photos(
+        mesh,
+        albedo,
+        lobe_weights,
+        test_views,
+        test_lights,
+        options,
+        test_dir,
+        photo_format="exr",
+        seed_offset=options.n_photos,
+    )
+    for entry in test_photos:
+        stem = Path(entry["name"]).stem
+        entry["photo"] = f"test/photos/{entry['name']}"
+        entry["mask"] = f"test/masks/{stem}.png"
+        entry["envmap"] = f"test/envmaps/{stem}.exr"
+    if test_views:
+        write_colmap_text(test_dir / "sparse", test_views)
     write_colmap_text(out / "sparse", views)
     save_mesh_ply(out / "mesh.ply", mesh, colors=linear_to_srgb(albedo))
     atomic_savez(
@@ -842,6 +933,7 @@ def generate_scene(
         "n_faces": len(mesh.faces),
         "model": "f = albedo/pi + sum_b w_b (N_b+2)/(2 pi) max(0, wi . mirror(wo))^N_b",
         "photos": photos,
+        "test_photos": test_photos,
         "seconds": round(time.perf_counter() - start, 3),
     }
     with atomic_path(out / "manifest.json") as tmp:

@@ -174,6 +174,7 @@ class TestOptions:
         [
             ({"format": "jpg"}, "format"),
             ({"n_photos": 0}, "n_photos"),
+            ({"n_test_photos": -1}, "n_test_photos"),
             ({"width": 8}, "at least 16"),
             ({"materials": [{"colour": [0.5, 0.5, 0.5], "lobes": [0.1]}]}, "lobe_exponents"),
             ({"materials": [{"colour": [1.5, 0.5, 0.5], "lobes": [0, 0]}]}, "outside"),
@@ -222,6 +223,97 @@ class TestGenerateScene:
         )
         with pytest.raises(ValueError, match="must be linear HDR"):
             generate_scene(opts, tmp_path / "out")
+
+
+@pytest.fixture(scope="module")
+def held_out(tmp_path_factory):
+    """The same small scene without and with 2 held-out photos."""
+    root = tmp_path_factory.mktemp("held_out")
+    kwargs = {
+        "subdivisions": 3,
+        "n_photos": 3,
+        "width": 32,
+        "height": 32,
+        "spp": 4,
+        "envmap_height": 16,
+        "seed": 3,
+    }
+    without = generate_scene(SyntheticOptions(**kwargs), root / "without")
+    with_ = generate_scene(SyntheticOptions(**kwargs, n_test_photos=2), root / "with")
+    return root, without, with_
+
+
+class TestTestPhotos:
+    """Held-out photos: other cameras, other lights, linear EXR, and no effect on the others."""
+
+    def test_training_photos_unchanged(self, held_out):
+        root, without, with_ = held_out
+        files = [
+            p.relative_to(root / "without")
+            for p in sorted((root / "without").rglob("*"))
+            if p.is_file() and p.name != "manifest.json" and "test" not in p.parts
+        ]
+        assert len(files) == 3 * 3 + 3 + 2  # photos, masks, envmaps; sparse; mesh, truth
+        for rel in files:
+            assert (root / "with" / rel).read_bytes() == (root / "without" / rel).read_bytes(), rel
+        assert without["photos"] == [
+            {**p, "seconds": q["seconds"]}
+            for p, q in zip(with_["photos"], without["photos"], strict=True)
+        ]
+
+    def test_no_test_photos_gives_empty_folders(self, held_out):
+        root, without, _ = held_out
+        assert without["test_photos"] == []
+        for sub in ("photos", "masks", "envmaps", "sparse"):
+            folder = root / "without" / "test" / sub
+            assert folder.is_dir() and not list(folder.iterdir()), sub
+
+    def test_held_out_set(self, held_out):
+        from relight.cameras import read_colmap_model
+        from relight.imageio import read_exr, read_mask
+
+        root, _, with_ = held_out
+        out = root / "with"
+        entries = with_["test_photos"]
+        assert [e["name"] for e in entries] == ["test_000.exr", "test_001.exr"]
+        for e in entries:
+            photo = read_exr(out / e["photo"])  # linear EXR although the training set is PNG
+            assert photo.shape == (32, 32, 3) and photo.max() > 0
+            assert read_mask(out / e["mask"]).sum() == e["object_pixels"] > 50
+            assert read_exr(out / e["envmap"]).shape == (16, 32, 3)
+            assert e["photo"].startswith("test/photos/") and e["envmap"].startswith("test/")
+        test_views = read_colmap_model(out / "test" / "sparse")
+        train_views = read_colmap_model(out / "sparse")
+        assert [v.name for v in test_views] == ["test_000.exr", "test_001.exr"]
+        gaps = np.linalg.norm(
+            np.array([v.centre for v in test_views])[:, None]
+            - np.array([v.centre for v in train_views])[None],
+            axis=2,
+        )
+        assert gaps.min() > 0.1  # other viewpoints (camera distance about 3.4)
+        train_suns = np.array([p["sun_direction"] for p in with_["photos"]])
+        test_suns = np.array([e["sun_direction"] for e in entries])
+        assert (test_suns @ train_suns.T).max() < 0.9999  # other lights
+
+    def test_deterministic(self, held_out, tmp_path):
+        root, _, _ = held_out
+        opts = SyntheticOptions(
+            subdivisions=3,
+            n_photos=3,
+            n_test_photos=2,
+            width=32,
+            height=32,
+            spp=4,
+            envmap_height=16,
+            seed=3,
+        )
+        generate_scene(opts, tmp_path)
+        for rel in (
+            "test/photos/test_001.exr",
+            "test/envmaps/test_000.exr",
+            "test/sparse/images.txt",
+        ):
+            assert (tmp_path / rel).read_bytes() == (root / "with" / rel).read_bytes(), rel
 
 
 class TestFromSharedData:
