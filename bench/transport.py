@@ -70,7 +70,8 @@ def scene(n_photos: int = 13):
         )
         vertex.append(s.vertex)
         views.append(s.view_world)
-    return mesh, np.concatenate(vertex), np.concatenate(views).astype(np.float64)
+    photo = np.concatenate([np.full(len(v), k) for k, v in enumerate(vertex)])
+    return mesh, np.concatenate(vertex), np.concatenate(views).astype(np.float64), photo
 
 
 def environment() -> np.ndarray:
@@ -88,7 +89,7 @@ def main() -> None:
     parser.add_argument("--full", action="store_true", help="also time all samples")
     args = parser.parse_args()
     t0 = time.perf_counter()
-    mesh, vertex, views = scene()
+    mesh, vertex, views, _ = scene()
     print(
         f"{mesh.n_vertices} vertices, {len(vertex)} samples over 13 photos "
         f"({time.perf_counter() - t0:.1f} s to sample); {os.cpu_count()} cores, "

@@ -4,13 +4,13 @@ Renders a camera of a COLMAP model (chosen by image name) under an environment m
 .hdr/.exr in the world frame) or a point/distant light, to a linear EXR and an sRGB PNG::
 
     relight-render --mesh results/demo/geometry/mesh.ply \\
-        --materials results/demo/synthetic/truth.npz \\
+        --materials results/demo/relight/model.npz \\
         --cameras results/demo/geometry/cameras --image view_000.png \\
         --envmap my_probe.hdr --out relit/view_000
 
-Reflectance files: ``.npz`` with ``albedo`` (n, 3), ``lobe_weights`` (n, L) and
-``lobe_exponents`` (L,) (the synthetic ground truth's format): a Lambertian term plus normalised
-Phong lobes.
+Reflectance files: the inverse renderer's ``relight/model.npz``, or a synthetic ground truth
+``truth.npz`` (``albedo`` (n, 3), ``lobe_weights`` (n, L), ``lobe_exponents`` (L,): a Lambertian
+term plus normalised Phong lobes).
 """
 
 from __future__ import annotations
@@ -33,9 +33,34 @@ __all__ = ["load_materials", "main"]
 log = logging.getLogger(__name__)
 
 
-def load_materials(path: str | Path, n_vertices: int) -> tuple[BRDFBasis, np.ndarray]:
-    """Read per-vertex reflectance into a basis and weights (n, n_lobes, 3)."""
+def load_materials(
+    path: str | Path, n_vertices: int, faces: np.ndarray | None = None
+) -> tuple[BRDFBasis, np.ndarray]:
+    """Read per-vertex reflectance into a basis and weights (n, n_lobes, 3).
+
+    ``path`` is the inverse renderer's ``relight/model.npz`` (its basis and weights;
+    unobserved vertices take their neighbours' reflectance when ``faces`` is given) or a
+    synthetic ground truth ``truth.npz``.
+    """
     path = Path(path)
+    try:
+        with np.load(path) as data:
+            is_model = "format" in data.files
+    except (OSError, ValueError) as err:
+        raise ValueError(f"{path}: not a readable .npz reflectance file ({err})") from err
+    if is_model:
+        from relight.model import RelightModel, fill_unobserved
+
+        model = RelightModel.load(path)
+        if model.weights.shape[0] != n_vertices:
+            raise ValueError(
+                f"{path}: weights for {model.weights.shape[0]} vertices but the mesh has "
+                f"{n_vertices}"
+            )
+        weights = np.asarray(model.weights, dtype=np.float32)
+        if faces is not None:
+            weights = fill_unobserved(faces, weights, model.observed).astype(np.float32)
+        return model.basis, weights
     try:
         with np.load(path) as data:
             albedo = np.asarray(data["albedo"], dtype=np.float32)
@@ -90,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         mesh = load_mesh(args.mesh)
-        basis, weights = load_materials(args.materials, mesh.n_vertices)
+        basis, weights = load_materials(args.materials, mesh.n_vertices, mesh.faces)
         views = {Path(v.name).name: v for v in read_colmap_model(args.cameras)}
         if args.image not in views:
             raise ValueError(

@@ -79,10 +79,15 @@ class InverseOptions:
         Stop when the robust objective falls by less than this fraction in one iteration.
     lighting : LightingOptions
         The lighting QP (smoothness, IRLS, solver tolerance and iteration cap).
-    lighting_rows : int
-        Most samples per photo in the lighting step, drawn at random once (seeded) from those
-        of positive confidence; 0 uses all. The lighting has ``n^2`` unknowns per channel, so
-        a few times ``n^2`` rows determine it; the material step always uses every sample.
+    lighting_rows_per_texel : float
+        Most samples per photo in the lighting step, as a multiple of the ``n^2`` unknowns of
+        a map, drawn at random once (seeded) from those of positive confidence; 0 uses all.
+        A few rows per unknown determine the lighting (its cost grows with the rows); the
+        material step always uses every sample.
+    material_iterations : int
+        Rounds of B1, B2, B3 (with IRLS weights from the latest residuals) per lighting step.
+        They cost a fraction of a lighting step and let the reflectance settle for the
+        lighting before it is re-estimated.
     blend_l1 : float
         Relative L1 weight of the blending weights (:func:`relight.reflectance.solve_blending`).
     reference_albedo : float
@@ -98,7 +103,8 @@ class InverseOptions:
     max_iterations: int = 12
     tol: float = 1e-3
     lighting: LightingOptions = field(default_factory=LightingOptions)
-    lighting_rows: int = 16384
+    lighting_rows_per_texel: float = 8.0
+    material_iterations: int = 4
     blend_l1: float = 1e-3
     reference_albedo: float = 0.5
     specular_fraction: float = 0.05
@@ -113,13 +119,19 @@ class InverseOptions:
         for name, low in (
             ("n_materials", 1),
             ("max_iterations", 1),
-            ("lighting_rows", 0),
+            ("material_iterations", 1),
             ("seed", 0),
         ):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
                 raise ValueError(f"{name}={value!r} but expected an integer >= {low}")
-        for name in ("tol", "blend_l1", "reference_albedo", "specular_fraction"):
+        for name in (
+            "tol",
+            "blend_l1",
+            "reference_albedo",
+            "specular_fraction",
+            "lighting_rows_per_texel",
+        ):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float):
                 raise ValueError(f"{name}={value!r} but expected a number")
@@ -332,7 +344,8 @@ def invert(
     y = np.where(used[:, None], samples.rgb / y_scale, 0.0).astype(np.float64)
     rng = np.random.default_rng(opts.seed)
     per_photo = [transport.subset(sl) for sl in ranges]
-    subsets = [_lighting_subset(kappa[sl], opts.lighting_rows, rng) for sl in ranges]
+    limit = math.ceil(opts.lighting_rows_per_texel * n * n)
+    subsets = [_lighting_subset(kappa[sl], limit, rng) for sl in ranges]
     light_rows = [
         t if len(sub) == t.n_samples else t.subset(sub)
         for t, sub in zip(per_photo, subsets, strict=True)
@@ -394,7 +407,8 @@ def invert(
             y_sub = y[sl][sub]
             results: list[LightingResult] = []
             for ch in range(3):
-                rows = rows_t.combined(w[v_sub, :, ch])
+                # Densified once per photo and channel, read by every IRLS pass.
+                rows = rows_t.combined(w[v_sub, :, ch]).toarray()
                 res = solve_lighting(
                     rows,
                     y_sub[:, ch],
@@ -430,21 +444,33 @@ def invert(
             weights_pc[sl] = kappa[sl, None] * omega
         step_seconds["basis"] = time.perf_counter() - t0
 
-        # ---- B1, B2, B3: reflectance and gauge ------------------------------------------
-        t0 = time.perf_counter()
-        blend = refl.solve_blending(a, y, weights_pc, vertex, c, n_v, l1=opts.blend_l1, beta0=beta)
-        beta = blend.beta
-        step_seconds["blending"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        c, _ = refl.solve_materials(a, y, weights_pc, vertex, beta, n_materials=c.shape[0])
-        c, beta, scale = refl.fix_gauge(
-            c, beta, reference_albedo=opts.reference_albedo, valid=observed & blend.valid
-        )
-        c, beta = refl.renormalise(c, beta)
-        light /= scale[None, None, None, :]
-        a /= scale[None, None, :].astype(np.float32)
-        total_scale *= scale
-        step_seconds["materials"] = time.perf_counter() - t0
+        # ---- B1, B2, B3: reflectance and gauge, a few rounds for the fixed lighting ------
+        step_seconds["blending"] = step_seconds["materials"] = 0.0
+        for inner in range(opts.material_iterations):
+            if inner > 0:  # IRLS weights of the new reflectance's residuals
+                t0 = time.perf_counter()
+                w = refl.vertex_weights(beta, c)
+                for sl in ranges:
+                    r = np.einsum("pbc,pbc->pc", a[sl], w[vertex[sl]]) - y[sl]
+                    omega, _ = _irls_all(r, kappa[sl], y[sl], opts.lighting)
+                    weights_pc[sl] = kappa[sl, None] * omega
+                step_seconds["basis"] += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            blend = refl.solve_blending(
+                a, y, weights_pc, vertex, c, n_v, l1=opts.blend_l1, beta0=beta
+            )
+            beta = blend.beta
+            step_seconds["blending"] += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            c, _ = refl.solve_materials(a, y, weights_pc, vertex, beta, n_materials=c.shape[0])
+            c, beta, scale = refl.fix_gauge(
+                c, beta, reference_albedo=opts.reference_albedo, valid=observed & blend.valid
+            )
+            c, beta = refl.renormalise(c, beta)
+            light /= scale[None, None, None, :]
+            a /= scale[None, None, :].astype(np.float32)
+            total_scale *= scale
+            step_seconds["materials"] += time.perf_counter() - t0
 
         # ---- objective ------------------------------------------------------------------
         w = refl.vertex_weights(beta, c)

@@ -109,6 +109,12 @@ class SyntheticOptions:
         Wavelength of the albedo texture, as a fraction of the object's bounding radius.
     texture_contrast : float
         Albedo modulation depth in [0, 1).
+    noise : float
+        Relative Gaussian noise added to every pixel and channel of the (training) photos
+        after exposure, e.g. 0.01 for 1 %.
+    outlier_fraction : float
+        Fraction of each training photo's object pixels replaced by uniform random colours in
+        [0, 1] after exposure (gross outliers the model cannot explain).
     seed : int
     """
 
@@ -131,6 +137,8 @@ class SyntheticOptions:
     lobe_exponents: list[float] = field(default_factory=lambda: [50.0, 500.0])
     texture_wavelength: float = 0.25
     texture_contrast: float = 0.6
+    noise: float = 0.0
+    outlier_fraction: float = 0.0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -151,6 +159,10 @@ class SyntheticOptions:
             raise ValueError(f"{self.width=}, {self.height=} but expected at least 16 px")
         if not 0 < self.fov_deg < 170:
             raise ValueError(f"{self.fov_deg=} but expected in (0, 170)")
+        if not 0 <= self.noise < 1:
+            raise ValueError(f"{self.noise=} but expected in [0, 1)")
+        if not 0 <= self.outlier_fraction < 1:
+            raise ValueError(f"{self.outlier_fraction=} but expected in [0, 1)")
         if not 0 <= self.clip_fraction < 0.5:
             raise ValueError(f"{self.clip_fraction=} but expected in [0, 0.5)")
         if not self.materials:
@@ -762,6 +774,19 @@ def _coverage_masks(mesh: Mesh, view: View, caster: RayCaster, supersample: int 
     return np.asarray(hit.mean(axis=(1, 3)), dtype=np.float32)
 
 
+def _corrupt(
+    image: np.ndarray, mask: np.ndarray, options: SyntheticOptions, rng: np.random.Generator
+) -> np.ndarray:
+    """Relative Gaussian noise on every pixel, then uniform random colours on some object pixels."""
+    out = image * (1.0 + options.noise * rng.standard_normal(image.shape)).astype(np.float32)
+    out = np.maximum(out, 0.0)
+    if options.outlier_fraction > 0:
+        ys, xs = np.nonzero(mask)
+        pick = rng.random(len(ys)) < options.outlier_fraction
+        out[ys[pick], xs[pick]] = rng.random((int(pick.sum()), 3)).astype(np.float32)
+    return out.astype(np.float32)
+
+
 def _render_photos(
     mesh: Mesh,
     albedo: np.ndarray,
@@ -773,6 +798,7 @@ def _render_photos(
     *,
     photo_format: str,
     seed_offset: int,
+    corrupt: bool = False,
 ) -> list[dict[str, Any]]:
     """Render, expose and write one photo per view; return their manifest entries.
 
@@ -802,6 +828,8 @@ def _render_photos(
         level = float(np.quantile(peak, 1.0 - options.clip_fraction)) if peak.size else 1.0
         exposure = 1.0 / max(level, 1e-12)
         image *= exposure
+        if corrupt and (options.noise > 0 or options.outlier_fraction > 0):
+            image = _corrupt(image, mask, options, np.random.default_rng((options.seed, 2, k)))
         stem = Path(view.name).stem
         if photo_format == "png":
             encoded = linear_to_srgb(np.clip(image, 0.0, 1.0))
@@ -891,6 +919,7 @@ def generate_scene(
         out,
         photo_format=options.format,
         seed_offset=0,
+        corrupt=True,
     )
     test_dir = out / "test"
     for sub in ("photos", "masks", "envmaps", "sparse"):

@@ -349,3 +349,30 @@ class TestFromSharedData:
         assert np.linalg.norm(out.vertices, axis=1).max() == pytest.approx(1.0, abs=1e-6)
         env = read_exr(tmp_path / "envmaps" / "view_000.exr")
         assert env.shape == (32, 64, 3) and env.min() >= 0
+
+
+class TestCorruption:
+    def test_noise_and_outliers_follow_the_options(self):
+        from relight.synthetic import SyntheticOptions, _corrupt
+
+        rng = np.random.default_rng(0)
+        image = np.full((200, 200, 3), 0.5, np.float32)
+        mask = np.zeros((200, 200), bool)
+        mask[50:150, 50:150] = True
+        opts = SyntheticOptions(noise=0.01, outlier_fraction=0.05)
+        out = _corrupt(image, mask, opts, rng)
+        rel = out / 0.5 - 1.0
+        inliers = np.abs(rel).max(axis=2) < 0.06
+        assert abs(float(rel[inliers].std()) - 0.01) < 0.001
+        outliers = mask & ~inliers
+        assert 0.04 < outliers.sum() / mask.sum() < 0.06
+        assert not (~mask & ~inliers).any()  # outliers only on the object
+        assert out.dtype == np.float32 and np.all(out >= 0)
+
+    def test_options_are_checked(self):
+        from relight.synthetic import SyntheticOptions
+
+        with pytest.raises(ValueError, match="noise"):
+            SyntheticOptions(noise=-0.1)
+        with pytest.raises(ValueError, match="outlier_fraction"):
+            SyntheticOptions(outlier_fraction=1.0)

@@ -1,0 +1,170 @@
+"""The inverse renderer at the paper's size: 100K vertices, 13 photos, 6 materials, 7 BRDFs.
+
+Usage: python bench/inverse.py [--materials 6] [--iterations N] [--noise 0.01]
+
+The scene is bench/transport.py's self-occluding torus (100 000 vertices, 13 cameras of
+800 x 600, about 545 000 samples). The basis is Lambert plus the 6 lobes of the largest k-means
+clusters of the MERL Lafortune fits (../shared/data/brdf; Phong lobes of 6 exponents if that
+file is absent): 7 basis BRDFs. The truth has 6 materials on angular sectors of the torus with
+a per-vertex brightness texture, and a different light per photo (the light probes of
+../shared/data/envmaps rotated about +Z, or skies). The observations are the model's own
+predictions from the transport rows plus Gaussian noise (``--noise`` relative to each sample):
+this measures the solver's time and its convergence at size; accuracy against an independent
+renderer is measured on the Mitsuba scenes (bench/inverse_accuracy.py).
+
+Prints one Markdown table: wall time of visibility, transport and each inverse step, the
+iterations, the final RMSE against the noise level, albedo PSNR after a per-channel scale,
+and the peak resident memory.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import resource
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from transport import scene as torus_scene
+
+from relight import sphere
+from relight.brdf import BRDFBasis, Lambert, Phong, basis_from_merl
+from relight.haar import haar2d
+from relight.imageio import read_photo
+from relight.inverse import InverseOptions, SampleSet, invert, photo_ranges
+from relight.metrics import psnr_hdr
+from relight.synthetic import _rotate_envmap_z, sky_envmap
+from relight.transport import TransportOptions, assemble_transport
+from relight.visibility import VisibilityOptions, compute_visibility
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT.parent / "shared" / "data"
+
+
+def basis() -> BRDFBasis:
+    fits = DATA / "brdf" / "merl_lafortune1_ngan2005.csv"
+    if fits.is_file():
+        return basis_from_merl(fits, n_clusters=10, n_lobes=6, shape="phong")[0]
+    return BRDFBasis((Lambert(), *(Phong(e) for e in (10, 30, 80, 200, 500, 1500))))
+
+
+def lights(n_photos: int, n: int, rng: np.random.Generator) -> np.ndarray:
+    probes = sorted((DATA / "envmaps").glob("*.hdr")) if (DATA / "envmaps").is_dir() else []
+    out = []
+    for k in range(n_photos):
+        az = float(rng.uniform(0, 2 * math.pi))
+        if probes:
+            env = _rotate_envmap_z(read_photo(probes[k % len(probes)]).pixels, az, 64)
+        else:
+            el = float(rng.uniform(0.3, 1.2))
+            sun = np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+            env = sky_envmap(64, sun, sun_radius_deg=6.0, sun_radiance=60.0)
+        oct_map = sphere.latlong_to_oct(env, n, ss=4)
+        out.append(oct_map / oct_map.mean())
+    return np.stack(out)
+
+
+def truth_weights(mesh, n_lobes: int, n_materials: int, rng: np.random.Generator) -> np.ndarray:
+    """(V, B, 3): materials on angular sectors, a brightness texture, sparse specular lobes."""
+    angle = np.arctan2(mesh.vertices[:, 1], mesh.vertices[:, 0])
+    material = ((angle + math.pi) / (2 * math.pi) * n_materials).astype(int) % n_materials
+    c = np.zeros((n_materials, n_lobes, 3))
+    hues = np.linspace(0, 1, n_materials, endpoint=False)
+    for m, hue in enumerate(hues):
+        rgb = 0.25 + 0.55 * (0.5 + 0.5 * np.cos(2 * math.pi * (hue - np.array([0, 1, 2]) / 3)))
+        c[m, 0] = rgb
+        if m % 2:
+            c[m, 1 + (m // 2) % (n_lobes - 1)] = 0.3
+    texture = 0.75 + 0.5 * rng.uniform(size=mesh.n_vertices)
+    return c[material] * texture[:, None, None]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--materials", type=int, default=6)
+    parser.add_argument("--iterations", type=int, default=None)
+    parser.add_argument("--noise", type=float, default=0.01)
+    parser.add_argument("--resolution", type=int, default=32)
+    args = parser.parse_args()
+    rng = np.random.default_rng(0)
+    n = args.resolution
+    t0 = time.perf_counter()
+    mesh, vertex, views, photo = torus_scene()
+    t_sample = time.perf_counter() - t0
+    b = basis()
+    t0 = time.perf_counter()
+    vis = compute_visibility(
+        mesh.vertices, mesh.faces, mesh.normals, mesh.valid, VisibilityOptions(resolution=n)
+    )
+    t_vis = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    transport = assemble_transport(
+        b,
+        mesh.normals[vertex],
+        views,
+        lambda s: vis.fraction(vertex[s]),
+        TransportOptions(resolution=n, keep=128),
+    )
+    t_transport = time.perf_counter() - t0
+    n_photos = int(photo.max()) + 1
+    light = lights(n_photos, n, rng)
+    w_true = truth_weights(mesh, len(b), args.materials, rng)
+    rgb = np.zeros((len(vertex), 3))
+    for i, sl in enumerate(photo_ranges(photo, n_photos)):
+        hat = haar2d(light[i].transpose(2, 0, 1)).transpose(1, 2, 0)
+        rgb[sl] = transport.subset(sl).radiance(hat, w_true[vertex[sl]])
+    clean = rgb.copy()
+    rgb *= 1.0 + args.noise * rng.normal(size=rgb.shape)
+    samples = SampleSet(
+        vertex=vertex,
+        photo=photo,
+        rgb=np.maximum(rgb, 0.0),
+        confidence=np.ones(len(vertex)),
+        n_vertices=mesh.n_vertices,
+        n_photos=n_photos,
+    )
+    opts = InverseOptions(n_materials=args.materials)
+    if args.iterations:
+        opts.max_iterations = args.iterations
+    t0 = time.perf_counter()
+    result = invert(transport, samples, opts)
+    t_inverse = time.perf_counter() - t0
+    observed = result.observed
+    albedo = psnr_hdr(result.weights[observed, 0], w_true[observed, 0], scale=True)
+    noise_rms = float(np.sqrt(np.mean((rgb - clean) ** 2)))
+    peak_gib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    s = result.seconds
+    print(
+        f"{mesh.n_vertices} vertices, {len(vertex)} samples, {n_photos} photos, "
+        f"{args.materials} materials, {len(b)} basis BRDFs ({', '.join(b.names)}), n = {n}, "
+        f"K = 128; {os.cpu_count()} cores, {time.strftime('%Y-%m-%d')}\n"
+    )
+    print("| quantity | value |\n|---|---|")
+    rows = [
+        ("sampling the 13 photos (setup, not timed below)", f"{t_sample:.1f} s"),
+        ("visibility", f"{t_vis:.1f} s"),
+        ("transport assembly", f"{t_transport:.1f} s"),
+        ("inverse: initialisation", f"{s['init']:.1f} s"),
+        ("inverse: lighting steps", f"{s['lighting']:.1f} s"),
+        ("inverse: basis radiance + IRLS weights", f"{s['basis']:.1f} s"),
+        ("inverse: blending weights (B1)", f"{s['blending']:.1f} s"),
+        ("inverse: materials + gauge (B2, B3)", f"{s['materials']:.1f} s"),
+        ("inverse total", f"{t_inverse:.1f} s"),
+        ("transport + inverse", f"{t_transport + t_inverse:.1f} s"),
+        ("outer iterations (converged)", f"{result.iterations} ({result.converged})"),
+        ("final RMSE / noise RMS", f"{result.history[-1]['rmse']:.4g} / {noise_rms:.4g}"),
+        ("albedo PSNR (per-channel scale)", f"{albedo:.2f} dB"),
+        ("peak resident memory", f"{peak_gib:.1f} GiB"),
+    ]
+    for name, value in rows:
+        print(f"| {name} | {value} |")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,26 @@
+# Accuracy scene (bench/inverse_accuracy.py): a procedural object with a diffuse, a glossy
+# (N = 50) and a specular (N = 500) material, 12 photos under rotated light probes from
+# ../shared/data/envmaps (a different probe and azimuth per photo), 4 held-out photos from
+# other viewpoints under other lights. Linear EXR photos.
+description: Accuracy scene, three materials, 1 % noise and 5 % outlier pixels.
+synthetic:
+  mesh: procedural
+  subdivisions: 5
+  n_photos: 12
+  n_test_photos: 4
+  width: 384
+  height: 384
+  spp: 128
+  format: exr
+  envmaps:
+    - ../../../shared/data/envmaps/uffizi.hdr
+    - ../../../shared/data/envmaps/grace.hdr
+    - ../../../shared/data/envmaps/pisa.hdr
+    - ../../../shared/data/envmaps/ennis.hdr
+    - ../../../shared/data/envmaps/forest_slope_1k.hdr
+    - ../../../shared/data/envmaps/potsdamer_platz_1k.hdr
+    - ../../../shared/data/envmaps/studio_small_03_1k.hdr
+    - ../../../shared/data/envmaps/venice_sunset_1k.hdr
+  noise: 0.01
+  outlier_fraction: 0.05
+  seed: 3
