@@ -16,8 +16,13 @@ include: "workflow/rules/synthetic.smk"
 include: "workflow/rules/inventory.smk"
 include: "workflow/rules/linearise.smk"
 include: "workflow/rules/geometry.smk"
+include: "workflow/rules/sfm.smk"
+include: "workflow/rules/mvs.smk"
+include: "workflow/rules/mesh.smk"
 include: "workflow/rules/visibility.smk"
 include: "workflow/rules/samples.smk"
+include: "workflow/rules/relight.smk"
+include: "workflow/rules/evaluate.smk"
 
 
 rule all:

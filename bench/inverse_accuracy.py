@@ -33,6 +33,24 @@ def _stage_seconds(base: Path) -> dict[str, float]:
     return out
 
 
+def _albedo_well_observed(base: Path, min_samples: int = 4) -> tuple[float, int]:
+    """Albedo PSNR (per-channel scale) over vertices with >= min_samples fitted samples."""
+    import numpy as np
+
+    from relight.metrics import psnr_hdr
+    from relight.model import RelightModel
+    from relight.samples import load_samples
+
+    model = RelightModel.load(base / "relight" / "model.npz")
+    truth = np.load(base / "synthetic" / "truth.npz")
+    samples = load_samples(base / "samples" / "samples.npz")
+    used = samples["confidence"] > 0
+    counts = np.bincount(samples["vertex"][used], minlength=len(model.observed))
+    sel = model.observed & (counts >= min_samples)
+    value = psnr_hdr(model.weights[sel, 0], truth["albedo"][sel], scale=True)
+    return value, int(sel.sum())
+
+
 def run(scene: Path, workdir: Path, configfile: Path | None) -> dict:
     cmd = [str(SNAKEMAKE), "-s", str(ROOT / "Snakefile"), "-d", str(workdir), "--cores", "2"]
     if configfile:
@@ -47,6 +65,7 @@ def run(scene: Path, workdir: Path, configfile: Path | None) -> dict:
         "metrics": json.loads((base / "relight" / "metrics.json").read_text()),
         "rerender": json.loads((base / "relight" / "rerender.json").read_text()),
         "stages": _stage_seconds(base),
+        "albedo_4": _albedo_well_observed(base),
         "wall": wall,
     }
 
@@ -61,8 +80,8 @@ def main() -> None:
     print(f"{time.strftime('%Y-%m-%d')}; workdir {args.workdir}\n")
     header = (
         "| scene | relit PSNR-H fit / truth (median, worst) | relit PSNR-L fit / truth | "
-        "albedo PSNR | light direction error (median, worst) | irradiance error (median) | "
-        "re-render RMSE sRGB | iterations | relight s | total s |"
+        "albedo PSNR (all observed; >= 4 samples) | light direction error (median, worst) | "
+        "irradiance error (median) | re-render RMSE sRGB | iterations | relight s | total s |"
     )
     print(header + "\n|" + "---|" * 10)
     for name in names:
@@ -75,7 +94,7 @@ def main() -> None:
             f"| {fit['psnr_h']['median']:.2f}, {fit['psnr_h']['worst']:.2f} / "
             f"{truth['psnr_h']['median']:.2f}, {truth['psnr_h']['worst']:.2f} "
             f"| {fit['psnr_l']['median']:.2f} / {truth['psnr_l']['median']:.2f} "
-            f"| {e['albedo']['psnr']:.2f} "
+            f"| {e['albedo']['psnr']:.2f}; {r['albedo_4'][0]:.2f} ({r['albedo_4'][1]} vertices) "
             f"| {light['direction_error_deg']['median']:.2f}, "
             f"{light['direction_error_deg']['worst']:.2f} "
             f"| {light['irradiance_error']['median']:.3f} "

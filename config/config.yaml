@@ -36,3 +36,85 @@ samples:
   border_px: 2.0
   # Footprints less valid than this (overexposed, masked pixels) get zero confidence.
   min_valid_fraction: 0.98
+
+transport:
+  # Haar coefficients kept per transport row (K).
+  keep: 128
+  # direct (exact BRDF slices in the world frame) or rotation (Wang et al. 2006 tables).
+  method: direct
+  # Sub-texels per texel side for the BRDF slices.
+  supersample: 2
+  # Samples per batch.
+  chunk: 4096
+
+inverse:
+  # Outer iterations (lighting, blending, materials, gauge) and the stopping rule.
+  max_iterations: 10
+  tol: 1.0e-3
+  # Samples per photo in the lighting step per texel of the map (0: all); materials use all.
+  lighting_rows_per_texel: 8
+  # Rounds of blending + materials per lighting step.
+  material_iterations: 4
+  # L1 weight of the blending weights (relative).
+  blend_l1: 1.0e-3
+  # Gauge: mean diffuse albedo of the observed vertices.
+  reference_albedo: 0.5
+  specular_fraction: 0.05
+  seed: 0
+  # Lighting QP: Laplacian weight (relative to max diag), robust loss, solver limits.
+  smoothness: 1.0e-3
+  irls: l1
+  irls_iterations: 2
+  qp_tol: 1.0e-10
+  qp_max_iter: 200
+
+relight:
+  # Lat-long EXR height per photo.
+  envmap_height: 128
+
+sfm:
+  # Reconstructed geometry only. Longest side SIFT sees, keypoints per photo.
+  max_image_size: 1600
+  max_num_features: 4096
+  # auto: exhaustive up to exhaustive_max_photos photos, retrieval (bag of words) beyond.
+  matcher: auto
+  exhaustive_max_photos: 60
+  retrieval_neighbours: 40
+  sequential_overlap: 10
+  # per_image for Internet photos; single when one camera took every photo.
+  camera_mode: per_image
+  camera_model: SIMPLE_RADIAL
+  default_focal_length_factor: 1.2
+  min_num_inliers: 15
+  # 2D-3D inliers to register a photo (COLMAP: 30; 15 registers far more masked photos).
+  abs_pose_min_num_inliers: 15
+  triangulate_two_view_tracks: false
+  min_registered: 3
+  seed: 0
+
+mvs:
+  # Dense matching on the max_views photos with the most triangulated keypoints (0: all).
+  max_views: 40
+  # Stereo scale of the undistorted photos, sources per photo, plane hypotheses.
+  image_scale: 0.5
+  num_sources: 6
+  best_k: 3
+  num_depths: 64
+  window_radius: 4
+  refine_iterations: 4
+  min_ncc: 0.3
+  min_consistent: 1
+  fusion_min_pixels: 2
+  # auto: COLMAP's CUDA PatchMatch where pycolmap has CUDA, else the CPU plane sweep.
+  patch_match: auto
+  poisson_depth: 8
+  poisson_trim: 4.0
+
+mesh:
+  # Most vertices of the mesh every later stage reads.
+  vertex_budget: 100000
+  min_component_fraction: 0.01
+  max_hole_edges: 100
+  spike_factor: 4.0
+  crop_margin: 0.05
+  crop_percentile: 1.0

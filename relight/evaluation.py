@@ -557,7 +557,7 @@ def evaluate_scene(
     """
     from relight.cli import load_materials
     from relight.mesh import load_mesh
-    from relight.model import RelightModel
+    from relight.model import RelightModel, fill_unobserved
     from relight.raycast import RayCaster
     from relight.render import render_image
     from relight.visibility import Visibility
@@ -584,6 +584,9 @@ def evaluate_scene(
         truth_basis, truth_weights, truth_albedo = None, None, None
         skipped.append(f"true reflectance: {err}")
     caster = RayCaster(mesh.vertices, mesh.faces)
+    # Vertices no training photo saw take their neighbours' reflectance, as in every render
+    # of the product (relight-render, the re-renders).
+    model_weights = fill_unobserved(mesh.faces, model.weights, model.observed)
 
     # (a) relighting of the held-out photos
     per_test: list[dict[str, Any]] = []
@@ -599,7 +602,7 @@ def evaluate_scene(
         row: dict[str, Any] = {"name": view.name, "model": None, "truth": None}
         panels = [photo]
         for who, weights, basis in (
-            ("model", model.weights, model.basis),
+            ("model", model_weights, model.basis),
             ("truth", truth_weights, truth_basis),
         ):
             if weights is None or basis is None:

@@ -514,8 +514,15 @@ def invert(
                 )
         previous = objective
 
-    w = refl.vertex_weights(beta, c)
+    # The final gauge over the vertices that end up fitted (the loop's set can be larger: a
+    # vertex whose blending weights all went to 0 is no longer observed).
     observed = observed & (beta > 0).any(axis=1)
+    c, beta, scale = refl.fix_gauge(c, beta, reference_albedo=opts.reference_albedo, valid=observed)
+    c, beta = refl.renormalise(c, beta)
+    light /= scale[None, None, None, :]
+    a /= scale[None, None, :].astype(np.float32)
+    total_scale *= scale
+    w = refl.vertex_weights(beta, c)
     photo_rmse = np.zeros((n_i, 3))
     for i, sl in enumerate(ranges):
         r = np.einsum("pbc,pbc->pc", a[sl], w[vertex[sl]]) - y[sl]

@@ -14,6 +14,18 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 SNAKEMAKE = Path(sys.executable).with_name("snakemake")
 SHARED_DATA = ROOT.parent / "shared" / "data"
+TINY_CONFIG = ROOT / "tests" / "tiny_config.yaml"
+
+
+def tiny_config(extra: dict | None, path: Path) -> Path:
+    """A config file: the tiny scene's settings with ``extra`` blocks merged in."""
+    import yaml
+
+    data = yaml.safe_load(TINY_CONFIG.read_text())
+    for key, block in (extra or {}).items():
+        data.setdefault(key, {}).update(block)
+    path.write_text(yaml.safe_dump(data))
+    return path
 
 
 def run_snakemake(workdir: Path, *args: str, check: bool = True) -> subprocess.CompletedProcess:
@@ -48,7 +60,7 @@ def planned_jobs(proc: subprocess.CompletedProcess) -> dict[str, int]:
 def tiny_run(tmp_path_factory) -> Path:
     """The tiny CI scene (8-bit sRGB photos) run end to end; returns the working directory."""
     workdir = tmp_path_factory.mktemp("tiny")
-    run_snakemake(workdir, "--config", "scene=tiny")
+    run_snakemake(workdir, "--configfile", str(TINY_CONFIG), "--config", "scene=tiny")
     return workdir
 
 

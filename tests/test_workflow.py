@@ -11,7 +11,11 @@ from relight.mesh import load_mesh
 from relight.samples import load_samples
 from relight.visibility import Visibility
 
-from .conftest import planned_jobs, run_snakemake
+from .conftest import TINY_CONFIG, planned_jobs, run_snakemake, tiny_config
+
+TINY = ("--configfile", str(TINY_CONFIG))
+# Everything downstream of the samples, per photo or once.
+INVERSE = {"transport": 1, "relight": 1, "envmap": 12, "rerender": 12, "rerender_summary": 1}
 
 pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("tiny")]
 
@@ -63,41 +67,133 @@ class TestOutputs:
         assert clipped_total > 100  # the scene does overexpose (clip_fraction 2 %)
 
 
+class TestInverseOutputs:
+    """The relight, envmap, rerender and evaluate stages on the tiny scene (3 iterations)."""
+
+    def test_model_lights_and_materials(self, tiny_run):
+        from relight.model import RelightModel
+
+        base = tiny_run / "results" / "tiny" / "relight"
+        model = RelightModel.load(base / "model.npz")
+        assert len(model.photo_names) == 12 and model.light.shape == (12, 32, 32, 3)
+        assert np.all(np.isfinite(model.light)) and model.light.min() >= 0
+        assert model.observed.mean() > 0.8
+        albedo = model.weights[model.observed, 0]
+        np.testing.assert_allclose(albedo.mean(axis=0), 0.5, rtol=1e-4)  # the gauge
+        for stem in model.photo_names:
+            env = read_exr(base / stem.replace(".png", ".exr"))
+            assert env.shape == (128, 256, 3) and np.all(np.isfinite(env))
+
+    def test_materials_ply_holds_the_reflectance(self, tiny_run):
+        import trimesh
+
+        ply = trimesh.load(tiny_run / "results" / "tiny" / "relight" / "materials.ply")
+        props = ply.metadata["_ply_raw"]["vertex"]["data"].dtype.names
+        for key in ("albedo_r", "w_lambert_g", "w_phong_n500_b", "beta_0", "observed"):
+            assert key in props
+
+    def test_metrics_show_the_fit_improving(self, tiny_run):
+        metrics = json.loads((tiny_run / "results/tiny/relight/metrics.json").read_text())
+        history = metrics["history"]
+        assert metrics["iterations"] == len(history) == 3
+        assert history[-1]["objective"] < history[0]["objective"]
+        assert set(metrics["photos"]) == {f"view_{k:03d}.png" for k in range(12)}
+        assert "mean diffuse albedo" in metrics["gauge"]["convention"]
+
+    def test_rerenders_resemble_the_photos(self, tiny_run):
+        summary = json.loads((tiny_run / "results/tiny/relight/rerender.json").read_text())
+        assert summary["n_fitted"] == 12
+        # 8-bit photos of 32 spp renders: the noise alone is about 0.03 in sRGB
+        assert summary["rmse_srgb_mean"] < 0.1, summary["rmse_srgb_mean"]
+        figure = read_photo(tiny_run / "results/tiny/relight/rerender/view_000.png")
+        assert figure.pixels.shape[1] > 3 * 256  # photo | render | difference
+
+    def test_evaluation_reports_every_measure(self, tiny_run):
+        report = json.loads((tiny_run / "results/tiny/evaluation/evaluation.json").read_text())
+        assert np.isfinite(report["albedo"]["psnr"])
+        assert report["light"]["direction_error_deg"]["n"] == 12
+
+    def test_render_cli_relights_the_fitted_model(self, tiny_run, tmp_path):
+        import subprocess
+        import sys
+        from pathlib import Path
+
+        base = tiny_run / "results" / "tiny"
+        exe = Path(sys.executable).with_name("relight-render")
+        proc = subprocess.run(
+            [
+                str(exe),
+                "--mesh",
+                str(base / "geometry" / "mesh.ply"),
+                "--materials",
+                str(base / "relight" / "model.npz"),
+                "--cameras",
+                str(base / "geometry" / "cameras"),
+                "--image",
+                "view_001.png",
+                "--light-direction",
+                "0",
+                "0",
+                "1",
+                "--out",
+                str(tmp_path / "sun"),
+            ],
+            capture_output=True,
+            text=True,
+        )
+        assert proc.returncode == 0, proc.stderr
+        image = read_exr(tmp_path / "sun.exr")
+        assert image.max() > 0 and np.all(np.isfinite(image))
+
+
 class TestReruns:
     def test_second_run_plans_nothing(self, tiny_run):
-        proc = run_snakemake(tiny_run, "-n", "--config", "scene=tiny")
+        proc = run_snakemake(tiny_run, "-n", *TINY, "--config", "scene=tiny")
         assert planned_jobs(proc) == {}
 
     def test_linearise_parameter_reruns_only_what_depends_on_it(self, tiny_run, tmp_path):
-        extra = tmp_path / "extra.yaml"
-        extra.write_text(yaml.safe_dump({"linearise": {"dilate_px": 3}}))
+        extra = tiny_config({"linearise": {"dilate_px": 3}}, tmp_path / "extra.yaml")
         proc = run_snakemake(tiny_run, "-n", "--configfile", str(extra), "--config", "scene=tiny")
-        assert planned_jobs(proc) == {"linearise": 12, "samples_photo": 12, "samples": 1, "all": 1}
+        assert planned_jobs(proc) == {
+            "linearise": 12,
+            "samples_photo": 12,
+            "samples": 1,
+            **INVERSE,
+            "evaluate": 1,
+            "all": 1,
+        }
 
     def test_visibility_parameter_reruns_only_visibility(self, tiny_run, tmp_path):
-        extra = tmp_path / "extra.yaml"
-        extra.write_text(yaml.safe_dump({"visibility": {"resolution": 16}}))
+        extra = tiny_config({"visibility": {"resolution": 16}}, tmp_path / "extra.yaml")
         proc = run_snakemake(tiny_run, "-n", "--configfile", str(extra), "--config", "scene=tiny")
-        assert planned_jobs(proc) == {"visibility": 1, "all": 1}
+        assert planned_jobs(proc) == {"visibility": 1, **INVERSE, "evaluate": 1, "all": 1}
 
     def test_samples_parameter_reruns_samples_only(self, tiny_run, tmp_path):
-        extra = tmp_path / "extra.yaml"
-        extra.write_text(yaml.safe_dump({"samples": {"min_cos_view": 0.2}}))
+        extra = tiny_config({"samples": {"min_cos_view": 0.2}}, tmp_path / "extra.yaml")
         proc = run_snakemake(tiny_run, "-n", "--configfile", str(extra), "--config", "scene=tiny")
-        assert planned_jobs(proc) == {"samples_photo": 12, "samples": 1, "all": 1}
+        assert planned_jobs(proc) == {
+            "samples_photo": 12,
+            "samples": 1,
+            **INVERSE,
+            "evaluate": 1,
+            "all": 1,
+        }
 
     def test_one_stage_reruns_alone(self, tiny_run):
-        proc = run_snakemake(tiny_run, "-n", "--forcerun", "visibility", "--config", "scene=tiny")
-        assert planned_jobs(proc) == {"visibility": 1, "all": 1}
+        proc = run_snakemake(
+            tiny_run, "-n", *TINY, "--forcerun", "visibility", "--config", "scene=tiny"
+        )
+        assert planned_jobs(proc) == {"visibility": 1, **INVERSE, "evaluate": 1, "all": 1}
 
 
 class TestTargets:
     def test_literal_scene_target(self, tiny_run):
-        proc = run_snakemake(tiny_run, "-n", "scene=tiny")
+        # the target before --configfile, which takes every argument after it
+        proc = run_snakemake(tiny_run, "-n", "scene=tiny", *TINY)
         assert planned_jobs(proc) == {"scene_target": 1}
-        run_snakemake(tiny_run, "scene=tiny")
+        run_snakemake(tiny_run, "scene=tiny", *TINY)
         assert (tiny_run / "scene=tiny").exists()
-        assert planned_jobs(run_snakemake(tiny_run, "-n", "scene=tiny")) == {}
+        assert planned_jobs(run_snakemake(tiny_run, "-n", "scene=tiny", *TINY)) == {}
 
 
 class TestBadInput:
@@ -161,7 +257,8 @@ def given_run(tiny_run, tmp_path_factory):
     )
     before = _digest(data)
     workdir = tmp_path_factory.mktemp("given_run")
-    run_snakemake(workdir, "--config", f"scene={scene}")
+    # The front half only: this scene checks inputs, inventory and samples.
+    run_snakemake(workdir, "results/given/samples/samples.npz", "--config", f"scene={scene}")
     return data, before, workdir / "results" / "given"
 
 

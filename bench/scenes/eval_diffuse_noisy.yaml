@@ -1,4 +1,4 @@
-# Accuracy scene (bench/inverse_accuracy.py): a diffuse object with two materials, 12 photos
+# Accuracy scene (bench/inverse_accuracy.py): a diffuse object with two materials, 24 photos
 # under rotated light probes from
 # ../shared/data/envmaps (a different probe and azimuth per photo), 4 held-out photos from
 # other viewpoints under other lights. Linear EXR photos.
@@ -6,7 +6,7 @@ description: Accuracy scene, two diffuse materials, 1 % noise and 5 % outlier pi
 synthetic:
   mesh: procedural
   subdivisions: 5
-  n_photos: 12
+  n_photos: 24
   n_test_photos: 4
   width: 384
   height: 384

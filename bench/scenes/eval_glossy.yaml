@@ -1,12 +1,12 @@
 # Accuracy scene (bench/inverse_accuracy.py): a procedural object with a diffuse, a glossy
-# (N = 50) and a specular (N = 500) material, 12 photos under rotated light probes from
+# (N = 50) and a specular (N = 500) material, 24 photos under rotated light probes from
 # ../shared/data/envmaps (a different probe and azimuth per photo), 4 held-out photos from
 # other viewpoints under other lights. Linear EXR photos.
 description: Accuracy scene, three materials (diffuse, glossy, specular), light probes.
 synthetic:
   mesh: procedural
   subdivisions: 5
-  n_photos: 12
+  n_photos: 24
   n_test_photos: 4
   width: 384
   height: 384

@@ -1,6 +1,7 @@
 # Input functions and helpers shared by the stage rules. No rules here.
 import json
 from pathlib import Path
+from types import SimpleNamespace
 
 import yaml
 from snakemake.exceptions import WorkflowError
@@ -42,14 +43,19 @@ def sdir(name):
 def scene_outputs(name):
     """Final outputs of a scene: what `rule all` and `scene=NAME` build."""
     scene = get_scene(name)
-    if scene.geometry_source != "given":
-        raise WorkflowError(
-            f"{scene.path}: geometry source 'reconstruct' needs the sfm/mvs/mesh stages, which "
-            "this version does not have yet; give a mesh and a COLMAP camera model "
-            "(geometry: {source: given, mesh: ..., cameras: ...})"
-        )
+    if is_reconstructed(scene.name):
+        check_reconstructable(scene)
     base = sdir(scene.name)
-    return [f"{base}/samples/samples.npz", f"{base}/visibility/visibility.npz"]
+    outputs = [
+        f"{base}/relight/model.npz",
+        f"{base}/relight/materials.ply",
+        f"{base}/relight/metrics.json",
+        f"{base}/relight/rerender.json",
+    ]
+    if scene.is_synthetic:
+        outputs.append(f"{base}/evaluation/evaluation.json")
+    stems = photo_stems(SimpleNamespace(scene=scene.name))
+    return outputs + [f"{base}/relight/{stem}.exr" for stem in stems]
 
 
 def default_scene_outputs(wildcards):
@@ -83,6 +89,8 @@ def inventory_inputs(wildcards):
         return {"manifest": f"{synthetic_dir(wildcards)}/manifest.json"}
     from relight.scene import list_photos
 
+    if scene.geometry_source == "reconstruct":
+        check_reconstructable(scene)
     photos_dir = scene.resolve(scene.data["photos"])
     files = {"photos": [str(p) for p in list_photos(photos_dir)]}
     masks_dir = scene.resolve(scene.data.get("masks"))
@@ -130,7 +138,14 @@ def linearise_inputs(wildcards):
 
 
 def photo_stems(wildcards):
-    return [entry["stem"] for entry in inventory(wildcards)["photos"]]
+    """Stems of the photos every per-photo stage runs on: the inventory's usable photos, and
+    for reconstructed geometry only those that structure from motion registered."""
+    stems = [entry["stem"] for entry in inventory(wildcards)["photos"]]
+    if is_reconstructed(wildcards.scene):
+        with open(sfm_outputs(wildcards).report) as fh:
+            registered = {Path(name).stem for name in json.load(fh)["registered"]}
+        stems = [stem for stem in stems if stem in registered]
+    return stems
 
 
 # ---- geometry ------------------------------------------------------------------------------
@@ -156,10 +171,47 @@ def given_cameras_dir(wildcards):
     return str(scene.resolve(scene.data["geometry"]["cameras"]))
 
 
+def is_reconstructed(name):
+    """Whether the scene's mesh and cameras come from the sfm/mvs/mesh stages."""
+    return get_scene(name).geometry_source == "reconstruct"
+
+
+def check_reconstructable(scene):
+    """Fail at planning time when a reconstruct scene cannot have enough photos for SfM."""
+    from relight.scene import list_photos
+
+    photos_dir = scene.resolve(scene.data["photos"])
+    if not photos_dir.is_dir():
+        raise WorkflowError(f"{scene.path}: photo folder {photos_dir} does not exist")
+    n = len(list_photos(photos_dir))
+    if n < 3:
+        raise WorkflowError(
+            f"{scene.path}: geometry source 'reconstruct' needs at least 3 photos for structure "
+            f"from motion (about 10 or more that overlap work well) but {photos_dir} has {n}; "
+            "add photos or give the geometry (geometry: {source: given, mesh: ..., cameras: ...})"
+        )
+
+
+def sfm_outputs(wildcards):
+    """The sfm checkpoint's outputs (runs it first): model, cameras, report."""
+    return checkpoints.sfm.get(scene=wildcards.scene).output
+
+
 def geometry_files(wildcards):
-    """Mesh and camera model every downstream stage reads."""
+    """Mesh and camera model every downstream stage reads.
+
+    Given geometry: the validated copies in geometry/. Reconstructed geometry: the cleaned
+    mesh (mesh/mesh.ply) and the registered photos' cameras (sfm/cameras, the distorted
+    cameras of the original photos, named by the photos' file names).
+    """
     base = sdir(wildcards.scene)
+    if is_reconstructed(wildcards.scene):
+        return {"mesh": f"{base}/mesh/mesh.ply", "cameras": f"{base}/sfm/cameras"}
     return {"mesh": f"{base}/geometry/mesh.ply", "cameras": f"{base}/geometry/cameras"}
+
+
+def geometry_mesh(wildcards):
+    return geometry_files(wildcards)["mesh"]
 
 
 def per_photo_samples(wildcards):
@@ -173,3 +225,12 @@ def synthetic_options(wildcards):
 
 def scene_dir(wildcards):
     return str(get_scene(wildcards.scene).path.parent)
+
+
+def per_photo_rerender_metrics(wildcards):
+    base = sdir(wildcards.scene)
+    return [f"{base}/relight/rerender/{stem}.json" for stem in photo_stems(wildcards)]
+
+
+def scene_reflectance(wildcards):
+    return dict(get_scene(wildcards.scene).data["reflectance"])

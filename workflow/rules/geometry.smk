@@ -1,5 +1,5 @@
 # Given geometry: validate the mesh (vertex order kept), compute normals, copy the camera model.
-# Scenes with reconstructed geometry will get these files from the sfm/mvs/mesh stages instead.
+# Scenes with reconstructed geometry read mesh/mesh.ply and sfm/cameras instead (sfm/mvs/mesh.smk).
 
 
 rule geometry_given:

@@ -3,7 +3,7 @@
 
 rule visibility:
     input:
-        mesh=f"{RESULTS}/{{scene}}/geometry/mesh.ply",
+        mesh=geometry_mesh,
     output:
         visibility=f"{RESULTS}/{{scene}}/visibility/visibility.npz",
     params:

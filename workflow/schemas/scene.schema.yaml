@@ -46,6 +46,44 @@ properties:
       cameras:
         type: string
         description: Folder of a COLMAP sparse model (text or binary) whose image names are the photos' file names (source given).
+  reflectance:
+    type: object
+    description: The reflectance model fitted by the inverse renderer.
+    additionalProperties: false
+    default: {}
+    properties:
+      n_materials:
+        type: integer
+        minimum: 1
+        description: Materials M found by the HSV k-means initialisation and refined.
+        default: 3
+      basis:
+        type: string
+        enum: [phong, merl]
+        description: >
+          phong: Lambert plus normalised Phong lobes of the given exponents (the paper's
+          synthetic set); merl: Lambert plus the lobes of the largest k-means clusters of a
+          file of one-lobe Lafortune fits of measured materials (the paper's basis).
+        default: phong
+      exponents:
+        type: array
+        items: {type: number, exclusiveMinimum: 0}
+        description: Phong exponents of the specular lobes (basis phong).
+        default: [50, 500]
+      merl_fits:
+        type: [string, "null"]
+        description: CSV of one-lobe Lafortune fits (basis merl), e.g. Ngan et al. 2005's MERL fits.
+        default: null
+      n_lobes:
+        type: integer
+        minimum: 1
+        description: Specular lobes kept from the largest clusters (basis merl); 6 gives the paper's 7 BRDFs.
+        default: 6
+      n_clusters:
+        type: integer
+        minimum: 1
+        description: k-means clusters of the fits (basis merl).
+        default: 10
   synthetic:
     type: object
     description: Render the photos with ground truth (relight.synthetic) instead of reading a folder.
@@ -71,6 +109,13 @@ properties:
         minimum: 1
         description: Number of photos.
         default: 12
+      n_test_photos:
+        type: integer
+        minimum: 0
+        description: >
+          Extra photos from other viewpoints under other lights, rendered (linear EXR) into
+          synthetic/test/ and never fitted: the held-out set of the evaluate rule.
+        default: 0
       width:
         type: integer
         minimum: 16
@@ -165,6 +210,18 @@ properties:
         exclusiveMaximum: 1
         description: Albedo modulation depth.
         default: 0.6
+      noise:
+        type: number
+        minimum: 0
+        exclusiveMaximum: 1
+        description: Relative Gaussian noise added to every pixel of the training photos (0.01 = 1 %).
+        default: 0.0
+      outlier_fraction:
+        type: number
+        minimum: 0
+        exclusiveMaximum: 1
+        description: Fraction of each training photo's object pixels replaced by random colours.
+        default: 0.0
       seed:
         type: integer
         description: Random seed; same seed, same scene.

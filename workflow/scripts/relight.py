@@ -1,0 +1,18 @@
+"""Fit per-photo lighting and per-vertex reflectance (rule relight)."""
+
+from relight.inverse import options_from_config, run_relight
+from relight.logs import configure
+from relight.model import basis_from_config
+
+configure(snakemake.log[0])
+reflectance = snakemake.params.reflectance
+run_relight(
+    mesh=snakemake.input.mesh,
+    samples=snakemake.input.samples,
+    transport=snakemake.input.transport,
+    basis=basis_from_config(reflectance, snakemake.params.base_dir),
+    options=options_from_config(snakemake.params.options, reflectance["n_materials"]),
+    model_out=snakemake.output.model,
+    materials_out=snakemake.output.materials,
+    metrics_out=snakemake.output.metrics,
+)
