@@ -40,7 +40,7 @@ def linear_run(tmp_path_factory):
     workdir = tmp_path_factory.mktemp("linear")
     scene = workdir / "linear.yaml"
     scene.write_text(yaml.safe_dump(SCENE))
-    run_snakemake(workdir, "--config", f"scene={scene}", "results/linear/samples/samples.npz")
+    run_snakemake(workdir, "results/linear/samples/samples.npz", "--config", f"scene={scene}")
     base = workdir / "results" / "linear"
     syn = base / "synthetic"
     mesh = load_mesh(syn / "mesh.ply")

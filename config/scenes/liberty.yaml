@@ -5,7 +5,7 @@
 # Geometry comes from the photos: sfm (SIFT in the masks, retrieval matching, incremental
 # mapping, upright alignment) -> mvs (dense matching on the best-registered photos, fusion,
 # Poisson) -> mesh (crop, clean, simplify to 100K vertices). Only the photos that SfM
-# registers get samples, lighting and re-renders (docs/reconstruct_notes.md has the figures).
+# registers get samples, lighting and re-renders (docs/benchmarks.md has the figures).
 description: Statue of Liberty, Internet photo collection.
 photos: ../../../shared/data/liberty/images
 masks: ../../../shared/data/liberty/masks
