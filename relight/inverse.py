@@ -100,7 +100,7 @@ class InverseOptions:
     """
 
     n_materials: int = 3
-    max_iterations: int = 12
+    max_iterations: int = 10
     tol: float = 1e-3
     lighting: LightingOptions = field(default_factory=LightingOptions)
     lighting_rows_per_texel: float = 8.0
