@@ -389,6 +389,17 @@ def invert(
     total_scale = np.ones(3)
     weights_pc = np.zeros((p_total, 3))
     a = np.zeros((p_total, n_b, 3), dtype=np.float32)
+
+    def residual(sl: slice, w_: Float64Array) -> Float64Array:
+        """Prediction minus observation (m, 3) of one photo's samples."""
+        return np.asarray(np.einsum("pbc,pbc->pc", a[sl], w_[vertex[sl]]) - y[sl])
+
+    def reweight(w_: Float64Array) -> None:
+        """Every sample's confidence times the IRLS weight of its current residual."""
+        for sl in ranges:
+            omega, _ = _irls_all(residual(sl, w_), kappa[sl], y[sl], opts.lighting)
+            weights_pc[sl] = kappa[sl, None] * omega
+
     previous = math.inf
     converged = False
     iteration = 0
@@ -439,9 +450,7 @@ def invert(
         for i, sl in enumerate(ranges):
             light_hat = haar2d(light[i].transpose(2, 0, 1)).transpose(1, 2, 0)
             a[sl] = per_photo[i].basis_radiance(light_hat)
-            r = np.einsum("pbc,pbc->pc", a[sl], w[vertex[sl]]) - y[sl]
-            omega, _ = _irls_all(r, kappa[sl], y[sl], opts.lighting)
-            weights_pc[sl] = kappa[sl, None] * omega
+        reweight(w)
         step_seconds["basis"] = time.perf_counter() - t0
 
         # ---- B1, B2, B3: reflectance and gauge, a few rounds for the fixed lighting ------
@@ -449,11 +458,7 @@ def invert(
         for inner in range(opts.material_iterations):
             if inner > 0:  # IRLS weights of the new reflectance's residuals
                 t0 = time.perf_counter()
-                w = refl.vertex_weights(beta, c)
-                for sl in ranges:
-                    r = np.einsum("pbc,pbc->pc", a[sl], w[vertex[sl]]) - y[sl]
-                    omega, _ = _irls_all(r, kappa[sl], y[sl], opts.lighting)
-                    weights_pc[sl] = kappa[sl, None] * omega
+                reweight(refl.vertex_weights(beta, c))
                 step_seconds["basis"] += time.perf_counter() - t0
             t0 = time.perf_counter()
             blend = refl.solve_blending(
@@ -476,7 +481,7 @@ def invert(
         w = refl.vertex_weights(beta, c)
         sq = 0.0
         for sl in ranges:
-            r = np.einsum("pbc,pbc->pc", a[sl], w[vertex[sl]]) - y[sl]
+            r = residual(sl, w)
             _, loss = _irls_all(r, kappa[sl], y[sl], opts.lighting)
             objective += float(np.sum(kappa[sl, None] * loss))
             sq += float(np.sum((r[used[sl]]) ** 2))
@@ -525,7 +530,7 @@ def invert(
     w = refl.vertex_weights(beta, c)
     photo_rmse = np.zeros((n_i, 3))
     for i, sl in enumerate(ranges):
-        r = np.einsum("pbc,pbc->pc", a[sl], w[vertex[sl]]) - y[sl]
+        r = residual(sl, w)
         photo_rmse[i] = np.sqrt(np.mean(r[used[sl]] ** 2, axis=0)) * y_scale
     seconds["total"] = time.perf_counter() - t_start
     gauge = {
