@@ -38,17 +38,20 @@ from relight.brdf import BRDFBasis, Lambert, Phong, basis_from_merl
 from relight.haar import haar2d
 from relight.imageio import read_photo
 from relight.inverse import InverseOptions, SampleSet, invert, photo_ranges
+from relight.logs import configure
 from relight.metrics import psnr_hdr
 from relight.synthetic import _rotate_envmap_z, sky_envmap
-from relight.transport import TransportOptions, assemble_transport
+from relight.transport import Transport, TransportOptions, assemble_transport
 from relight.visibility import VisibilityOptions, compute_visibility
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
 
 
-def basis() -> BRDFBasis:
+def basis(kind: str = "merl") -> BRDFBasis:
     fits = DATA / "brdf" / "merl_lafortune1_ngan2005.csv"
+    if kind == "phong":
+        return BRDFBasis((Lambert(), Phong(50), Phong(500)))
     if fits.is_file():
         return basis_from_merl(fits, n_clusters=10, n_lobes=6, shape="phong")[0]
     return BRDFBasis((Lambert(), *(Phong(e) for e in (10, 30, 80, 200, 500, 1500))))
@@ -91,27 +94,42 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=None)
     parser.add_argument("--noise", type=float, default=0.01)
     parser.add_argument("--resolution", type=int, default=32)
+    parser.add_argument("--basis", choices=("merl", "phong"), default="merl")
+    parser.add_argument(
+        "--cache", type=Path, default=None, help="folder to keep the scene's transport between runs"
+    )
+    parser.add_argument("--rows-per-texel", type=float, default=None)
+    parser.add_argument("--material-iterations", type=int, default=None)
     args = parser.parse_args()
+    configure(None)
     rng = np.random.default_rng(0)
     n = args.resolution
     t0 = time.perf_counter()
     mesh, vertex, views, photo = torus_scene()
     t_sample = time.perf_counter() - t0
-    b = basis()
+    b = basis(args.basis)
+    cached = None if args.cache is None else args.cache / f"transport_{args.basis}_{n}.npz"
     t0 = time.perf_counter()
     vis = compute_visibility(
         mesh.vertices, mesh.faces, mesh.normals, mesh.valid, VisibilityOptions(resolution=n)
     )
     t_vis = time.perf_counter() - t0
     t0 = time.perf_counter()
-    transport = assemble_transport(
-        b,
-        mesh.normals[vertex],
-        views,
-        lambda s: vis.fraction(vertex[s]),
-        TransportOptions(resolution=n, keep=128),
-    )
-    t_transport = time.perf_counter() - t0
+    if cached is not None and cached.is_file():
+        transport = Transport.load(cached)
+        t_transport = math.nan  # not measured in this run
+    else:
+        transport = assemble_transport(
+            b,
+            mesh.normals[vertex],
+            views,
+            lambda s: vis.fraction(vertex[s]),
+            TransportOptions(resolution=n, keep=128),
+        )
+        t_transport = time.perf_counter() - t0
+        if cached is not None:
+            cached.parent.mkdir(parents=True, exist_ok=True)
+            transport.save(cached)
     n_photos = int(photo.max()) + 1
     light = lights(n_photos, n, rng)
     w_true = truth_weights(mesh, len(b), args.materials, rng)
@@ -132,6 +150,10 @@ def main() -> None:
     opts = InverseOptions(n_materials=args.materials)
     if args.iterations:
         opts.max_iterations = args.iterations
+    if args.rows_per_texel:
+        opts.lighting_rows_per_texel = args.rows_per_texel
+    if args.material_iterations:
+        opts.material_iterations = args.material_iterations
     t0 = time.perf_counter()
     result = invert(transport, samples, opts)
     t_inverse = time.perf_counter() - t0

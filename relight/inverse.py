@@ -29,14 +29,17 @@ import enum
 import json
 import logging
 import math
+import os
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+from threadpoolctl import threadpool_limits
 
 from relight import reflectance as refl
 from relight.brdf import BRDFBasis
@@ -97,6 +100,9 @@ class InverseOptions:
     chroma_weighted : bool
         Chroma-weighted HSV features for the k-means (:func:`relight.reflectance.hsv_kmeans_init`).
     seed : int
+    threads : int
+        Lighting solves run at once, each on one BLAS thread; 0 uses every core this process
+        may run on. The result does not depend on it.
     """
 
     n_materials: int = 3
@@ -110,6 +116,7 @@ class InverseOptions:
     specular_fraction: float = 0.05
     chroma_weighted: bool = True
     seed: int = 0
+    threads: int = 0
 
     def __post_init__(self) -> None:
         if isinstance(self.lighting, dict):
@@ -121,6 +128,7 @@ class InverseOptions:
             ("max_iterations", 1),
             ("material_iterations", 1),
             ("seed", 0),
+            ("threads", 0),
         ):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
@@ -258,6 +266,24 @@ def photo_ranges(photo: np.ndarray, n_photos: int) -> list[slice]:
     return [slice(int(bounds[i]), int(bounds[i + 1])) for i in range(n_photos)]
 
 
+def _map_tasks(
+    fn: Callable[[Any], LightingResult], tasks: list[Any], workers: int
+) -> list[LightingResult]:
+    """``[fn(t) for t in tasks]`` on ``workers`` threads, each with single-threaded BLAS.
+
+    The lighting solves are independent (each photo and channel warm-starts from its own
+    previous map), so the result does not depend on ``workers``. One BLAS thread per solve
+    and one solve per core beats two BLAS threads per solve: the 1024 x 1024 Cholesky
+    factorisations of the QP scale poorly across threads and stall badly when the cores are
+    shared (measured: 0.3 s on one thread against 1.7-8.6 s on two, on a loaded machine).
+    """
+    with threadpool_limits(limits=1, user_api="blas"):
+        if workers <= 1 or len(tasks) <= 1:
+            return [fn(t) for t in tasks]
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            return list(pool.map(fn, tasks))
+
+
 def _lighting_subset(confidence: np.ndarray, limit: int, rng: np.random.Generator) -> np.ndarray:
     used = np.flatnonzero(confidence > 0)
     if limit and used.size > limit:
@@ -350,6 +376,7 @@ def invert(
         t if len(sub) == t.n_samples else t.subset(sub)
         for t, sub in zip(per_photo, subsets, strict=True)
     ]
+    workers = opts.threads or len(os.sched_getaffinity(0))
     seconds = {"init": 0.0, "lighting": 0.0, "basis": 0.0, "blending": 0.0, "materials": 0.0}
 
     # ---- initialisation (ALGORITHMS.md 5.7) ---------------------------------------------
@@ -410,30 +437,37 @@ def invert(
 
         # ---- A: lighting, per photo and channel -----------------------------------------
         t0 = time.perf_counter()
-        for i, sl in enumerate(ranges):
-            sub = subsets[i]
-            rows_t = light_rows[i]
-            v_sub = vertex[sl][sub]
-            k_sub = kappa[sl][sub]
-            y_sub = y[sl][sub]
-            results: list[LightingResult] = []
-            for ch in range(3):
-                # Densified once per photo and channel, read by every IRLS pass.
-                rows = rows_t.combined(w[v_sub, :, ch]).toarray()
-                res = solve_lighting(
-                    rows,
-                    y_sub[:, ch],
-                    k_sub,
-                    n,
-                    opts.lighting,
-                    x0=light[i, :, :, ch],
-                    transform="haar",
-                    estimate_condition=iteration == 1,
-                )
+
+        def lighting_task(
+            task: tuple[int, int],
+            w_: Float64Array = w,
+            light_: Float64Array = light,
+            first: bool = iteration == 1,
+        ) -> LightingResult:
+            i_, ch_ = task
+            sub_ = subsets[i_]
+            sl_ = ranges[i_]
+            # Densified once per photo and channel, read by every IRLS pass.
+            rows = light_rows[i_].combined(w_[vertex[sl_][sub_], :, ch_]).toarray()
+            return solve_lighting(
+                rows,
+                y[sl_][sub_][:, ch_],
+                kappa[sl_][sub_],
+                n,
+                opts.lighting,
+                x0=light_[i_, :, :, ch_],
+                transform="haar",
+                estimate_condition=first,
+            )
+
+        tasks = [(i, ch) for i in range(n_i) for ch in range(3)]
+        solved = _map_tasks(lighting_task, tasks, workers)
+        for i in range(n_i):
+            results = solved[3 * i : 3 * i + 3]
+            for ch, res in enumerate(results):
                 light[i, :, :, ch] = res.light
-                results.append(res)
             diagnostics[i] = {
-                "rows": len(sub),
+                "rows": len(subsets[i]),
                 "condition": [r.condition for r in results]
                 if iteration == 1
                 else diagnostics[i].get("condition"),

@@ -192,6 +192,21 @@ class TestInvert:
         np.testing.assert_allclose(res.weights[res.observed, 0].mean(axis=0), 0.5, rtol=1e-6)
         assert np.all(res.light >= 0)
 
+    def test_threads_do_not_change_the_result(self, problem):
+        """Lighting solves on 1 and on 3 threads give the same fit, bit for bit."""
+        results = [
+            invert(
+                problem["transport"],
+                problem["samples"],
+                InverseOptions(n_materials=2, max_iterations=2, threads=threads),
+            )
+            for threads in (1, 3)
+        ]
+        np.testing.assert_array_equal(results[0].light, results[1].light)
+        np.testing.assert_array_equal(results[0].weights, results[1].weights)
+        with pytest.raises(ValueError, match="threads"):
+            InverseOptions(threads=-1)
+
     def test_rejects_mismatched_inputs(self, problem):
         s: SampleSet = problem["samples"]
         small = SampleSet(
