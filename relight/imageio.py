@@ -21,15 +21,24 @@ applied here, because OpenCV's ``IMREAD_UNCHANGED`` ignores it for those formats
 decoder applies the TIFF orientation tag (274, the same tag) itself, whatever the flags, so it is
 not applied a second time. Either way the pixels come out as Pillow's
 ``ImageOps.exif_transpose`` shows them.
+
+Damaged data: libjpeg decodes a JPEG whose scan is damaged by inventing the missing pixels and
+only warns on stderr. The readers capture what the C decoders print while decoding and refuse a
+photo whose decoder reports lost data; other decoder messages are logged as warnings naming
+the file.
 """
 
 from __future__ import annotations
 
 import contextlib
 import io
+import logging
 import os
 import re
 import secrets
+import sys
+import tempfile
+import threading
 import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -79,6 +88,8 @@ _PIL_FORMATS: Final = {"JPEG": "JPEG", "MPO": "JPEG", "PNG": "PNG", "TIFF": "TIF
 _EXIF_ORIENTATION: Final[int] = 0x0112
 _HDR_RESOLUTION: Final = re.compile(rb"([-+][XY]) (\d+) ([-+][XY]) (\d+)")
 _HDR_HEADER_BYTES: Final[int] = 1 << 16
+
+log = logging.getLogger(__name__)
 
 
 class ImageError(ValueError):
@@ -302,10 +313,13 @@ def atomic_path(path: PathLike) -> Iterator[Path]:
     On normal exit the temporary file is fsynced and renamed over ``path`` with
     :func:`os.replace` (atomic on POSIX and Windows), then the folder is fsynced. If the body
     raises, the temporary file is removed and ``path`` is left as it was. The temporary file is
-    created with mode 0o666 filtered by the umask, like an ordinary new file.
+    created with mode 0o666 filtered by the umask, like an ordinary new file. A process killed
+    outright (SIGKILL, power loss) cannot remove its temporary file; the next write of the same
+    target removes such leftovers first, so a rerun leaves no stray ``.tmp`` files.
     """
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
+    _remove_stale_temps(target)
     tmp = _reserve_temp(target)
     try:
         yield tmp
@@ -463,12 +477,22 @@ def _decode(file: Path, *, max_pixels: int) -> _Decoded:
 def _decode_opencv(file: Path, max_pixels: int) -> _Decoded:
     data = _read_bytes(file)
     fmt, orientation = _inspect_with_pillow(file, data, max_pixels)
-    try:
-        arr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
-    except cv2.error as exc:
-        raise ImageError(f"{file}: cannot decode {fmt}: {exc}") from exc
+    with _native_stderr() as notes:
+        try:
+            arr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+        except cv2.error as exc:
+            raise ImageError(f"{file}: cannot decode {fmt}: {exc}") from exc
+    said = f" ({'; '.join(notes)})" if notes else ""
     if arr is None:
-        raise ImageError(f"{file}: cannot decode {fmt}: truncated or corrupt data")
+        raise ImageError(f"{file}: cannot decode {fmt}: truncated or corrupt data{said}")
+    damage = [note for note in notes if _reports_lost_data(note)]
+    if damage:
+        raise ImageError(
+            f"{file}: cannot decode {fmt}: corrupt data, the decoder had to make up pixels "
+            f"({'; '.join(damage)})"
+        )
+    for note in notes:
+        log.warning("%s: decoder says: %s", file, note)
     if arr.dtype == np.uint8:
         is_float, bit_depth = False, 8
     elif arr.dtype == np.uint16:
@@ -512,10 +536,16 @@ def _inspect_with_pillow(file: Path, data: bytes, max_pixels: int) -> tuple[str,
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)
             im = Image.open(io.BytesIO(data))
     except Image.DecompressionBombError as exc:
-        raise ImageError(f"{file}: too large to read ({exc}); max_pixels={max_pixels}") from exc
-    except (OSError, SyntaxError, ValueError) as exc:
+        claimed = re.search(r"\((\d+) pixels\)", str(exc))
+        size = f"{claimed[1]} pixels" if claimed else "too many pixels"
         raise ImageError(
-            f"{file}: cannot decode: not a readable JPEG, PNG or TIFF ({exc})"
+            f"{file}: the header claims {size}, more than max_pixels={max_pixels}; refused "
+            "before decoding (a corrupt header or a decompression bomb)"
+        ) from exc
+    except (OSError, SyntaxError, ValueError) as exc:
+        reason = "unknown content" if "cannot identify" in str(exc) else str(exc)
+        raise ImageError(
+            f"{file}: cannot decode: not a readable JPEG, PNG or TIFF ({reason})"
         ) from exc
     with im:
         found = im.format or "unknown"
@@ -668,6 +698,52 @@ def _exr_planes(
 # small checks and file helpers
 
 
+# libjpeg warnings after which the decoder has filled in pixels it could not read. Others (such
+# as "N extraneous bytes before marker", common in camera files) leave the image intact.
+_LOST_DATA: Final = (
+    "premature end of data segment",
+    "bad huffman code",
+    "bad arithmetic code",
+    "instead of rst",
+    "premature end of jpeg file",
+)
+_NATIVE_STDERR_LOCK: Final = threading.Lock()
+
+
+def _reports_lost_data(note: str) -> bool:
+    text = note.lower()
+    return any(key in text for key in _LOST_DATA)
+
+
+@contextlib.contextmanager
+def _native_stderr() -> Iterator[list[str]]:
+    """Collect what C decoders (libjpeg, libpng) print on file descriptor 2 while in the block.
+
+    OpenCV reports a damaged JPEG scan only as a libjpeg warning on stderr and returns an image
+    with made-up pixels; capturing the descriptor is the one way to see it. The yielded list is
+    filled with the non-empty lines on exit. Where descriptor 2 cannot be duplicated (no stderr)
+    nothing is captured.
+    """
+    notes: list[str] = []
+    with _NATIVE_STDERR_LOCK, tempfile.TemporaryFile() as sink:
+        try:
+            sys.stderr.flush()
+            saved = os.dup(2)
+        except (OSError, ValueError, AttributeError):
+            saved = -1
+        if saved >= 0:
+            os.dup2(sink.fileno(), 2)
+        try:
+            yield notes
+        finally:
+            if saved >= 0:
+                os.dup2(saved, 2)
+                os.close(saved)
+                sink.seek(0)
+                text = sink.read().decode("utf-8", errors="replace")
+                notes.extend(line.strip() for line in text.splitlines() if line.strip())
+
+
 def _check_file(file: Path) -> None:
     try:
         size = file.stat().st_size
@@ -730,6 +806,19 @@ def _check_channel_names(channels: Sequence[str]) -> tuple[str, ...]:
 def _check_suffix(file: Path, suffix: str) -> None:
     if file.suffix.lower() != suffix:
         raise ValueError(f"{file}: suffix {file.suffix!r} but expected {suffix!r}")
+
+
+def _remove_stale_temps(target: Path) -> None:
+    """Remove temporary files of ``target`` (named as :func:`_reserve_temp` does) left behind."""
+    pattern = re.compile(
+        rf"\.{re.escape(target.name)}\.[0-9a-f]{{8}}\.tmp{re.escape(target.suffix)}"
+    )
+    prefix = f".{target.name}."
+    with contextlib.suppress(OSError):
+        for entry in os.scandir(target.parent):
+            if entry.name.startswith(prefix) and pattern.fullmatch(entry.name):
+                with contextlib.suppress(OSError):
+                    os.unlink(entry.path)
 
 
 def _reserve_temp(target: Path) -> Path:

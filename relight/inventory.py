@@ -17,7 +17,7 @@ from relight.cameras import read_colmap_model
 from relight.imageio import ImageError, atomic_path, read_mask, read_photo
 from relight.scene import SceneError, find_mask, list_photos
 
-__all__ = ["InventoryError", "build_inventory", "write_inventory"]
+__all__ = ["InventoryError", "build_inventory", "check_photo_folder", "write_inventory"]
 
 log = logging.getLogger(__name__)
 
@@ -56,28 +56,8 @@ def build_inventory(
     if on_unreadable not in ("skip", "fail"):
         raise ValueError(f"{on_unreadable=} but expected 'skip' or 'fail'")
     photos_dir = Path(photos_dir)
-    if not photos_dir.is_dir():
-        raise InventoryError(f"{photos_dir}: photo folder does not exist")
-    if masks_dir is not None and not Path(masks_dir).is_dir():
-        raise InventoryError(f"{masks_dir}: mask folder does not exist")
-    try:
-        files = list_photos(photos_dir)
-    except SceneError as err:
-        raise InventoryError(str(err)) from err
-    if not files:
-        raise InventoryError(f"{photos_dir}: no photos (looked for JPEG, PNG, TIFF, EXR, HDR)")
+    files = check_photo_folder(photos_dir, masks_dir)
     masks = Path(masks_dir) if masks_dir else None
-    if masks is not None:
-        stems = {f.stem for f in files}
-        for m in sorted(p for p in masks.iterdir() if p.is_file() and not p.name.startswith(".")):
-            if m.stem not in stems:
-                raise InventoryError(
-                    f"{m}: mask matches no photo in {photos_dir} "
-                    "(masks must have the photos' names)"
-                )
-        for f in files:
-            if find_mask(masks, f) is None:
-                raise InventoryError(f"{f}: no mask named {f.stem}.* in {masks}")
     cameras = None
     if cameras_dir:
         cameras = {Path(v.name).name for v in read_colmap_model(cameras_dir)}
@@ -126,6 +106,62 @@ def build_inventory(
         )
     log.info("%d photos usable, %d skipped", len(photos), len(skipped))
     return {"photos": photos, "skipped": skipped, "photos_dir": str(photos_dir.resolve())}
+
+
+def check_photo_folder(
+    photos_dir: str | Path, masks_dir: str | Path | None = None, *, min_photos: int = 1
+) -> list[Path]:
+    """The checks of a photo folder that need only file names (cheap enough to plan with).
+
+    Parameters
+    ----------
+    photos_dir : path
+        The folder of photos.
+    masks_dir : path, optional
+        The folder of masks: every photo must have a mask of the same stem and every mask
+        file (not hidden) must belong to a photo.
+    min_photos : int, default 1
+        Fewest photos accepted.
+
+    Returns
+    -------
+    list of Path
+        The photo files, sorted by name (:func:`relight.scene.list_photos`).
+
+    Raises
+    ------
+    InventoryError
+        If a folder does not exist, there are fewer than ``min_photos`` photos, two photos
+        share a stem, or a mask and the photos do not pair up; the message names the file.
+    """
+    photos_dir = Path(photos_dir)
+    if not photos_dir.is_dir():
+        raise InventoryError(f"{photos_dir}: photo folder does not exist")
+    if masks_dir is not None and not Path(masks_dir).is_dir():
+        raise InventoryError(f"{masks_dir}: mask folder does not exist")
+    try:
+        files = list_photos(photos_dir)
+    except SceneError as err:
+        raise InventoryError(str(err)) from err
+    if not files:
+        raise InventoryError(f"{photos_dir}: no photos (looked for JPEG, PNG, TIFF, EXR, HDR)")
+    if len(files) < min_photos:
+        raise InventoryError(
+            f"{photos_dir}: {len(files)} photos but at least {min_photos} are needed"
+        )
+    if masks_dir is not None:
+        masks = Path(masks_dir)
+        stems = {f.stem for f in files}
+        for m in sorted(p for p in masks.iterdir() if p.is_file() and not p.name.startswith(".")):
+            if m.stem not in stems:
+                raise InventoryError(
+                    f"{m}: mask matches no photo in {photos_dir} "
+                    "(masks must have the photos' names)"
+                )
+        for f in files:
+            if find_mask(masks, f) is None:
+                raise InventoryError(f"{f}: no mask named {f.stem}.* in {masks}")
+    return files
 
 
 def write_inventory(path: str | Path, inventory: dict[str, Any]) -> None:

@@ -108,7 +108,7 @@ def _clean_faces(vertices: np.ndarray, faces: np.ndarray, source: str) -> np.nda
     if faces.ndim != 2 or faces.shape[1] != 3:
         raise MeshError(f"{source}: faces have shape {faces.shape} but expected (m, 3) triangles")
     if len(faces) == 0:
-        raise MeshError(f"{source}: the mesh has no faces")
+        raise MeshError(f"{source}: the mesh has no faces; expected a triangle mesh")
     if faces.min() < 0 or faces.max() >= len(vertices):
         raise MeshError(
             f"{source}: face indices span [{faces.min()}, {faces.max()}] "
@@ -122,7 +122,12 @@ def _clean_faces(vertices: np.ndarray, faces: np.ndarray, source: str) -> np.nda
     if degenerate.all():
         raise MeshError(f"{source}: all {len(faces)} faces are degenerate (zero area)")
     if degenerate.any():
-        log.warning("%s: dropped %d degenerate faces of %d", source, degenerate.sum(), len(faces))
+        log.warning(
+            "%s: dropped %d degenerate faces (repeated vertex or zero area) of %d",
+            source,
+            degenerate.sum(),
+            len(faces),
+        )
     return faces[~degenerate]
 
 
@@ -235,7 +240,10 @@ def load_mesh(path: str | Path) -> Mesh:
     except Exception as err:  # trimesh raises many kinds
         raise MeshError(f"{path}: cannot read mesh: {err}") from err
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.vertices) == 0:
-        raise MeshError(f"{path}: no triangle mesh found")
+        raise MeshError(
+            f"{path}: no triangle faces found; expected a triangle mesh (a point cloud or a "
+            "file without faces cannot be used)"
+        )
     normals = _ply_normals(loaded) if path.suffix.lower() == ".ply" else None
     return make_mesh(loaded.vertices, loaded.faces, normals, source=str(path))
 

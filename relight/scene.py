@@ -98,8 +98,13 @@ def fill_defaults(instance: Any, schema: dict[str, Any]) -> Any:
 
 
 def _format_error(err: jsonschema.ValidationError, source: str) -> str:
-    where = "/".join(str(p) for p in err.absolute_path) or "(top level)"
-    return f"{source}: key {where}: {err.message}"
+    where = "/".join(str(p) for p in err.absolute_path)
+    if err.validator == "additionalProperties" and isinstance(err.instance, dict):
+        allowed = sorted(err.schema.get("properties", {}))
+        unknown = sorted(str(k) for k in err.instance if k not in allowed)
+        keys = ", ".join((f"{where}/{k}" if where else k) for k in unknown)
+        return f"{source}: unknown key {keys} was unexpected; allowed here: {', '.join(allowed)}"
+    return f"{source}: key {where or '(top level)'}: {err.message}"
 
 
 def validate(instance: Any, schema: dict[str, Any], source: str) -> dict[str, Any]:
@@ -129,21 +134,31 @@ def resolve_scene(spec: str, scenes_dir: str | Path) -> Path:
     Parameters
     ----------
     spec : str
-        A scene name (a file ``<scenes_dir>/<spec>.yaml``) or a path to a scene file (anything
-        containing a path separator or ending in ``.yaml``/``.yml``).
+        A scene name (a file ``<scenes_dir>/<spec>.yaml``) or a path to a scene file, which
+        must end in ``.yaml`` or ``.yml`` and may then lie anywhere.
     scenes_dir : path
         Folder of named scenes (``config/scenes``).
+
+    Raises
+    ------
+    SceneError
+        If the file does not exist, or ``spec`` is not a path to a YAML file and not a safe
+        name (letters, digits, ``_``, ``-`` and ``.``, starting with a letter or digit, no
+        ``/``, ``\\`` or ``..``): a name names the results folder.
     """
     scenes_dir = Path(scenes_dir)
-    if spec.endswith((".yaml", ".yml")) or "/" in spec or "\\" in spec:
+    if not isinstance(spec, str) or not spec:
+        raise SceneError(f"scene={spec!r} but expected a scene name or a path to a .yaml file")
+    if spec.endswith((".yaml", ".yml")):
         path = Path(spec).expanduser().resolve()
         if not path.is_file():
             raise SceneError(f"scene file {spec} does not exist")
         return path
-    if not _NAME.match(spec) or ".." in spec:
+    if not _NAME.fullmatch(spec) or ".." in spec:
         raise SceneError(
-            f"scene name {spec!r} is not allowed: use letters, digits, '_', '-', '.' "
-            "(no '/' or '..'), or give a path to a scene file"
+            f"scene name {spec!r} is not allowed: a name uses letters, digits, '_', '-' and '.' "
+            "(no '/' or '..', since it names the results folder); to use a scene file "
+            "elsewhere give its path ending in .yaml"
         )
     path = scenes_dir / f"{spec}.yaml"
     if not path.is_file():
@@ -166,7 +181,7 @@ def load_scene(path: str | Path, schema: dict[str, Any]) -> Scene:
         raise SceneError(f"{path}: expected a mapping of keys, got {type(raw).__name__}")
     data = validate(raw, schema, str(path))
     name = str(data.get("name") or path.stem)
-    if not _NAME.match(name) or ".." in name:
+    if not _NAME.fullmatch(name) or ".." in name:
         raise SceneError(f"{path}: scene name {name!r} would not be a safe results folder name")
     synthetic = data.get("synthetic") is not None
     if synthetic:
