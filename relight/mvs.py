@@ -61,6 +61,7 @@ import pycolmap
 
 from relight.cameras import View, read_colmap_model
 from relight.imageio import atomic_path, atomic_write_bytes, read_mask, read_photo, write_mask
+from relight.logs import Progress, progress
 
 __all__ = [
     "DenseView",
@@ -1001,7 +1002,7 @@ def filter_geometric(
             "lists but expected equal lengths"
         )
     filtered, counts = [], []
-    for i, ref in enumerate(views):
+    for i, ref in enumerate(progress(views, what="mvs filter", unit="views", logger=log)):
         depth = np.asarray(depths[i], dtype=np.float64)
         if depth.shape != ref.shape:
             raise ValueError(f"depths[{i}].shape={depth.shape} but expected {ref.shape}")
@@ -1357,6 +1358,7 @@ def run_mvs(
     t2 = time.perf_counter()
     cv2_threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
+    counter = Progress(len(dense), "mvs depth maps", unit="views", logger=log)
     try:
 
         def one(i: int) -> tuple[np.ndarray, np.ndarray]:
@@ -1370,6 +1372,7 @@ def run_mvs(
                 int((depth > 0).sum()),
                 time.perf_counter() - start,
             )
+            counter.advance(detail=dense[i].name)
             return depth, score
 
         if options.num_threads > 1:
@@ -1379,12 +1382,16 @@ def run_mvs(
             results = [one(i) for i in range(len(dense))]
     finally:
         cv2.setNumThreads(cv2_threads)
+        counter.close()
     photometric = [r[0] for r in results]
     timings["depth_maps"] = time.perf_counter() - t2
 
     t3 = time.perf_counter()
     filtered, _ = filter_geometric(dense, photometric, neighbours, options)
-    for view, depth in zip(dense, filtered, strict=True):
+    written = progress(
+        zip(dense, filtered, strict=True), len(dense), "mvs normals", unit="views", logger=log
+    )
+    for view, depth in written:
         normals = normals_from_depth(depth, view.K, options.normal_window_radius)
         depth = np.where(np.any(normals != 0, axis=2), depth, 0.0).astype(np.float32)
         write_dense_map(ws / "stereo" / "depth_maps" / f"{view.name}.geometric.bin", depth)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import time
 from pathlib import Path
 from typing import Any
 
@@ -99,6 +100,7 @@ def rerender_photo(
     sRGB. Unobserved vertices take their neighbours' reflectance for display only; the errors
     count only pixels of the photo's validity mask that the render covers.
     """
+    t0 = time.perf_counter()
     relit = RelightModel.load(model)
     mesh_ = load_mesh(mesh)
     views = [v for v in read_colmap_model(cameras) if Path(v.name).stem == photo]
@@ -108,6 +110,7 @@ def rerender_photo(
     valid = read_mask(mask, pixels.shape[:2])
     vis = Visibility.load(visibility)
     weights = fill_unobserved(mesh_.faces, relit.weights, relit.observed)
+    log.info("%s: inputs read in %.1f s", photo, time.perf_counter() - t0)
     metrics: dict[str, Any] = {"photo": views[0].name}
     try:
         light = relit.light_of(photo)
@@ -119,6 +122,7 @@ def rerender_photo(
         metrics.update(image_errors(render, pixels, np.zeros(valid.shape, bool)))
         metrics["fitted"] = False
     else:
+        t1 = time.perf_counter()
         render, coverage, _ = render_image(
             mesh_,
             views[0],
@@ -128,6 +132,7 @@ def rerender_photo(
             visibility=vis,
             resolution=relit.resolution,
         )
+        log.info("%s: rendered in %.1f s", photo, time.perf_counter() - t1)
         compare = valid & (coverage > 0.5)
         metrics.update(image_errors(render, pixels, compare))
         metrics["fitted"] = True

@@ -28,6 +28,7 @@ import numpy as np
 
 from relight.cameras import View
 from relight.imageio import atomic_savez
+from relight.logs import progress
 from relight.mesh import Mesh, vertex_areas
 from relight.raycast import RayCaster
 from relight.sphere import local_frames
@@ -332,7 +333,7 @@ def gather(paths: list[str | Path], out: str | Path) -> dict[str, int]:
     """
     names: list[str] = []
     parts: list[PhotoSamples] = []
-    for p in paths:
+    for p in progress(paths, what="samples gather", unit="photos", logger=log):
         name, s = PhotoSamples.load(p)
         names.append(name)
         parts.append(s)

@@ -26,6 +26,7 @@ from relight import sphere
 from relight.cameras import View, pinhole_view, write_colmap_text
 from relight.imageio import atomic_path, atomic_savez, read_photo, write_exr, write_mask, write_png
 from relight.linearise import linear_to_srgb
+from relight.logs import Progress
 from relight.mesh import Mesh, load_mesh, make_mesh, save_mesh_ply
 from relight.raycast import RayCaster
 
@@ -809,6 +810,7 @@ def _render_photos(
     caster = RayCaster(mesh.vertices, mesh.faces)
     (out / "photos").mkdir(parents=True, exist_ok=True)
     photos = []
+    counter = Progress(len(views), f"render {out.name}/photos", unit="photos", logger=log)
     for k, (view, (env, info)) in enumerate(zip(views, lights, strict=True)):
         t0 = time.perf_counter()
         scene = mitsuba_scene(
@@ -853,6 +855,8 @@ def _render_photos(
         log.info(
             "rendered %s (%d/%d) in %.1f s", view.name, k + 1, len(views), time.perf_counter() - t0
         )
+        counter.advance()
+    counter.close()
     return photos
 
 

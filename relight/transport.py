@@ -35,6 +35,7 @@ import scipy.sparse as sp
 from relight import sphere
 from relight.brdf import BRDFBasis, tabulate_slice, world_slices
 from relight.haar import Selection, haar2d, truncate
+from relight.logs import Progress
 
 __all__ = [
     "Method",
@@ -313,6 +314,7 @@ def assemble_transport(
     n = options.resolution
     parts: list[sp.csr_matrix] = []
     seconds = {"slices": 0.0, "haar": 0.0, "truncate": 0.0}
+    counter = Progress(k, "transport", unit="samples", logger=log)
     for start in range(0, k, options.chunk):
         sel = np.arange(start, min(k, start + options.chunk))
         t0 = time.perf_counter()
@@ -329,6 +331,8 @@ def assemble_transport(
         seconds["haar"] += t2 - t1
         seconds["truncate"] += t3 - t2
         parts.append(sp.csr_matrix(csr, dtype=np.float32))
+        counter.advance(len(sel))
+    counter.close()
     matrix = (
         sp.csr_matrix(sp.vstack(parts, format="csr"), dtype=np.float32)
         if parts

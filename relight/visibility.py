@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from relight.imageio import atomic_savez
+from relight.logs import Progress
 from relight.raycast import RayCaster
 from relight.sphere import oct_supersample
 
@@ -412,30 +413,23 @@ def compute_visibility(
         len(chunks),
         options.threads,
     )
-    done = [0, 0]  # vertices done, rays traced
+    rays_traced = [0]
     lock = threading.Lock()
-    step = max(1, index.size // 10)
+    counter = Progress(int(index.size), "visibility", unit="vertices", logger=log)
 
     def run(ids: np.ndarray) -> None:
         rays = work(ids)
         with lock:
-            before = done[0] // step
-            done[0] += len(ids)
-            done[1] += rays
-            if done[0] // step > before or done[0] == index.size:
-                log.info(
-                    "visibility: %d / %d vertices (%.0f %%), %d rays",
-                    done[0],
-                    index.size,
-                    100.0 * done[0] / max(1, index.size),
-                    done[1],
-                )
+            rays_traced[0] += rays
+            traced = rays_traced[0]
+        counter.advance(len(ids), detail=f"{traced} rays")
 
-    if options.threads == 1 or len(chunks) <= 1:
-        for ids in chunks:
-            run(ids)
-    else:
-        with ThreadPoolExecutor(max_workers=options.threads) as pool:
-            for _ in pool.map(run, chunks):
-                pass
+    with counter:
+        if options.threads == 1 or len(chunks) <= 1:
+            for ids in chunks:
+                run(ids)
+        else:
+            with ThreadPoolExecutor(max_workers=options.threads) as pool:
+                for _ in pool.map(run, chunks):
+                    pass
     return Visibility(resolution=n, supersample=ss, data=data, offset=options.offset)

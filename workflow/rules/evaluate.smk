@@ -15,5 +15,8 @@ rule evaluate:
     benchmark:
         f"{RESULTS}/{{scene}}/benchmarks/evaluate.tsv"
     threads: 2
+    resources:
+        mem_mb=8000,
+        runtime=60,
     script:
         "../scripts/evaluate.py"

@@ -15,5 +15,9 @@ rule geometry_given:
         f"{RESULTS}/{{scene}}/logs/geometry_given.log",
     benchmark:
         f"{RESULTS}/{{scene}}/benchmarks/geometry_given.tsv"
+    threads: 1
+    resources:
+        mem_mb=2000,
+        runtime=10,
     script:
         "../scripts/geometry_given.py"

@@ -14,5 +14,9 @@ checkpoint inventory:
         f"{RESULTS}/{{scene}}/logs/inventory.log",
     benchmark:
         f"{RESULTS}/{{scene}}/benchmarks/inventory.tsv"
+    threads: 1
+    resources:
+        mem_mb=1000,
+        runtime=10,
     script:
         "../scripts/inventory.py"

@@ -16,5 +16,9 @@ rule linearise:
         f"{RESULTS}/{{scene}}/logs/linearise/{{photo}}.log",
     benchmark:
         f"{RESULTS}/{{scene}}/benchmarks/linearise/{{photo}}.tsv"
+    threads: 1
+    resources:
+        mem_mb=2000,
+        runtime=10,
     script:
         "../scripts/linearise.py"

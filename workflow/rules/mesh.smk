@@ -16,5 +16,9 @@ rule mesh:
         f"{RESULTS}/{{scene}}/logs/mesh.log",
     benchmark:
         f"{RESULTS}/{{scene}}/benchmarks/mesh.tsv"
+    threads: 1
+    resources:
+        mem_mb=4000,
+        runtime=30,
     script:
         "../scripts/mesh.py"

@@ -16,5 +16,8 @@ rule mvs:
     benchmark:
         f"{RESULTS}/{{scene}}/benchmarks/mvs.tsv"
     threads: 2
+    resources:
+        mem_mb=8000,
+        runtime=120,
     script:
         "../scripts/mvs.py"

@@ -17,6 +17,9 @@ rule transport:
     benchmark:
         f"{RESULTS}/{{scene}}/benchmarks/transport.tsv"
     threads: 2
+    resources:
+        mem_mb=16000,
+        runtime=120,
     script:
         "../scripts/transport.py"
 
@@ -39,6 +42,9 @@ rule relight:
     benchmark:
         f"{RESULTS}/{{scene}}/benchmarks/relight.tsv"
     threads: 2
+    resources:
+        mem_mb=16000,
+        runtime=240,
     script:
         "../scripts/relight.py"
 
@@ -52,6 +58,10 @@ rule envmap:
         height=config["relight"]["envmap_height"],
     log:
         f"{RESULTS}/{{scene}}/logs/envmap/{{photo}}.log",
+    threads: 1
+    resources:
+        mem_mb=1000,
+        runtime=10,
     script:
         "../scripts/envmap.py"
 
@@ -71,6 +81,10 @@ rule rerender:
         f"{RESULTS}/{{scene}}/logs/rerender/{{photo}}.log",
     benchmark:
         f"{RESULTS}/{{scene}}/benchmarks/rerender/{{photo}}.tsv"
+    threads: 1
+    resources:
+        mem_mb=4000,
+        runtime=20,
     script:
         "../scripts/rerender.py"
 
@@ -82,5 +96,9 @@ rule rerender_summary:
         summary=f"{RESULTS}/{{scene}}/relight/rerender.json",
     log:
         f"{RESULTS}/{{scene}}/logs/rerender_summary.log",
+    threads: 1
+    resources:
+        mem_mb=1000,
+        runtime=5,
     script:
         "../scripts/rerender_summary.py"

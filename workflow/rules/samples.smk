@@ -14,6 +14,10 @@ rule samples_photo:
         f"{RESULTS}/{{scene}}/logs/samples/{{photo}}.log",
     benchmark:
         f"{RESULTS}/{{scene}}/benchmarks/samples/{{photo}}.tsv"
+    threads: 1
+    resources:
+        mem_mb=2000,
+        runtime=10,
     script:
         "../scripts/samples_photo.py"
 
@@ -27,5 +31,9 @@ rule samples:
         f"{RESULTS}/{{scene}}/logs/samples.log",
     benchmark:
         f"{RESULTS}/{{scene}}/benchmarks/samples.tsv"
+    threads: 1
+    resources:
+        mem_mb=4000,
+        runtime=15,
     script:
         "../scripts/samples_gather.py"

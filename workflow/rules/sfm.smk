@@ -16,5 +16,8 @@ checkpoint sfm:
     benchmark:
         f"{RESULTS}/{{scene}}/benchmarks/sfm.tsv"
     threads: 2
+    resources:
+        mem_mb=8000,
+        runtime=120,
     script:
         "../scripts/sfm.py"

@@ -18,5 +18,8 @@ rule synthesize:
     benchmark:
         f"{RESULTS}/{{scene}}/benchmarks/synthesize.tsv"
     threads: 2
+    resources:
+        mem_mb=4000,
+        runtime=60,
     script:
         "../scripts/synthesize.py"

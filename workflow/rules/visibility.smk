@@ -13,5 +13,8 @@ rule visibility:
     benchmark:
         f"{RESULTS}/{{scene}}/benchmarks/visibility.tsv"
     threads: 2
+    resources:
+        mem_mb=4000,
+        runtime=30,
     script:
         "../scripts/visibility.py"
