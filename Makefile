@@ -6,7 +6,7 @@ PYTHON ?= python3.11
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
-SYSTEM_PACKAGES := libllvm19 libusb-1.0-0
+SYSTEM_PACKAGES := libllvm19 libusb-1.0-0 chromium
 CORES ?= 2
 
 .PHONY: setup system demo test lint check clean-results
@@ -14,7 +14,8 @@ CORES ?= 2
 setup: system $(STAMP)
 
 # Debian packages: LLVM 19 for Mitsuba's llvm variant (Debian 12's LLVM 15 aborts), libusb for
-# open3d. Installed only when missing; needs root (or sudo).
+# open3d, chromium for the report's headless-browser test (tests/test_report.py). Installed only
+# when missing; needs root (or sudo).
 system:
 	@missing=""; for p in $(SYSTEM_PACKAGES); do \
 	  dpkg-query -W -f='$${Status}' $$p 2>/dev/null | grep -q "install ok installed" || missing="$$missing $$p"; \

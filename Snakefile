@@ -23,6 +23,8 @@ include: "workflow/rules/visibility.smk"
 include: "workflow/rules/samples.smk"
 include: "workflow/rules/relight.smk"
 include: "workflow/rules/evaluate.smk"
+include: "workflow/rules/export.smk"
+include: "workflow/rules/report.smk"
 
 
 rule all:

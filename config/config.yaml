@@ -118,3 +118,10 @@ mesh:
   spike_factor: 4.0
   crop_margin: 0.05
   crop_percentile: 1.0
+
+report:
+  # Longest side in pixels of every picture in results/<scene>/report/report.html.
+  size: 256
+  # Light probes the model is relit under besides two synthetic skies: lat-long .hdr/.exr
+  # files in the world frame (+Z up), paths relative to the working directory.
+  probes: []

@@ -15,7 +15,17 @@ from .conftest import TINY_CONFIG, planned_jobs, run_snakemake, tiny_config
 
 TINY = ("--configfile", str(TINY_CONFIG))
 # Everything downstream of the samples, per photo or once.
-INVERSE = {"transport": 1, "relight": 1, "envmap": 12, "rerender": 12, "rerender_summary": 1}
+# What reruns below the samples: the inverse renderer, its per-photo outputs, exports, report.
+INVERSE = {
+    "transport": 1,
+    "relight": 1,
+    "envmap": 12,
+    "rerender": 12,
+    "rerender_summary": 1,
+    "export_envmap": 12,
+    "export": 1,
+    "report": 1,
+}
 
 pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("tiny")]
 

@@ -54,7 +54,11 @@ def scene_outputs(name):
     ]
     if scene.is_synthetic:
         outputs.append(f"{base}/evaluation/evaluation.json")
+    outputs.append(f"{base}/report/report.html")
     stems = photo_stems(SimpleNamespace(scene=scene.name))
+    outputs += [f"{base}/export/{name}" for name in ("model.glb", "model.ply", "manifest.json")]
+    exports = [f"envmaps/{stem}.{ext}" for stem in stems for ext in ("exr", "png", "json")]
+    outputs += [f"{base}/export/{name}" for name in exports]
     return outputs + [f"{base}/relight/{stem}.exr" for stem in stems]
 
 
@@ -70,9 +74,11 @@ def scene_encoding(wildcards):
     return get_scene(wildcards.scene).encoding
 
 
+# A scene is a safe folder name (relight.scene.resolve_scene); a photo is a file's stem, never
+# hidden (list_photos skips those), so neither can climb out of the results folder with '..'.
 wildcard_constraints:
-    scene=r"[A-Za-z0-9][A-Za-z0-9_.\-]*",
-    photo=r"[^/]+",
+    scene=r"(?![^/]*\.\.)[A-Za-z0-9][A-Za-z0-9_.\-]*",
+    photo=r"(?!\.)[^/\\]+",
 
 
 # ---- photos, masks and cameras of a scene ---------------------------------------------------
@@ -87,16 +93,24 @@ def inventory_inputs(wildcards):
     scene = get_scene(wildcards.scene)
     if scene.is_synthetic:
         return {"manifest": f"{synthetic_dir(wildcards)}/manifest.json"}
-    from relight.scene import list_photos
-
     if scene.geometry_source == "reconstruct":
         check_reconstructable(scene)
     photos_dir = scene.resolve(scene.data["photos"])
-    files = {"photos": [str(p) for p in list_photos(photos_dir)]}
     masks_dir = scene.resolve(scene.data.get("masks"))
+    files = {"photos": [str(p) for p in check_photo_names(scene, photos_dir, masks_dir)]}
     if masks_dir is not None:
         files["masks"] = sorted(str(p) for p in masks_dir.iterdir() if p.is_file())
     return files
+
+
+def check_photo_names(scene, photos_dir, masks_dir):
+    """The photo files, after the checks that need only their names (at planning time)."""
+    from relight.inventory import InventoryError, check_photo_folder
+
+    try:
+        return check_photo_folder(photos_dir, masks_dir)
+    except InventoryError as err:
+        raise WorkflowError(f"scene {scene.path}: {err}") from None
 
 
 def inventory_params(wildcards):
@@ -234,3 +248,37 @@ def per_photo_rerender_metrics(wildcards):
 
 def scene_reflectance(wildcards):
     return dict(get_scene(wildcards.scene).data["reflectance"])
+
+
+# ---- the report -------------------------------------------------------------------------
+
+
+def report_inputs(wildcards):
+    """Everything the report reads (the report rule's input function), the outputs of a finished
+    run and the user's light probes (config report.probes)."""
+    base = sdir(wildcards.scene)
+    stems = photo_stems(wildcards)
+    files = {
+        **geometry_files(wildcards),
+        "inventory": f"{base}/inventory.json",
+        "model": f"{base}/relight/model.npz",
+        "visibility": f"{base}/visibility/visibility.npz",
+        "metrics": f"{base}/relight/metrics.json",
+        "rerender": f"{base}/relight/rerender.json",
+        "masks": [f"{base}/images/{stem}.mask.png" for stem in stems],
+        "envmaps": [f"{base}/relight/{stem}.exr" for stem in stems],
+        "rerenders": [f"{base}/relight/rerender/{stem}.png" for stem in stems],
+        "probes": list(config["report"]["probes"]),
+    }
+    if is_reconstructed(wildcards.scene):
+        files["sfm_report"] = f"{base}/sfm/report.json"
+        files["mesh_report"] = f"{base}/mesh/report.json"
+    if get_scene(wildcards.scene).is_synthetic:
+        files["evaluation"] = f"{base}/evaluation/evaluation.json"
+    return files
+
+
+def report_geometry(wildcards):
+    """Where the scene's mesh and cameras came from: synthetic, given or reconstruct."""
+    scene = get_scene(wildcards.scene)
+    return "synthetic" if scene.is_synthetic else scene.geometry_source

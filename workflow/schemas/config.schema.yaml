@@ -434,3 +434,24 @@ properties:
         exclusiveMaximum: 50
         description: The crop box spans these to 100 minus these percentiles of the sparse points.
         default: 1.0
+  report:
+    type: object
+    description: >
+      The self-contained HTML report of a scene (results/SCENE/report/report.html,
+      relight.report): photos, geometry, lighting, relit views, errors, timings.
+    additionalProperties: false
+    default: {}
+    properties:
+      size:
+        type: integer
+        minimum: 16
+        description: Longest side in pixels of every picture in the report (never enlarged).
+        default: 256
+      probes:
+        type: array
+        items:
+          type: string
+        description: >
+          Light probes the model is relit under, besides two synthetic skies: lat-long linear
+          HDR files (.hdr/.exr, 2:1, world frame), paths relative to the working directory.
+        default: []
