@@ -25,6 +25,7 @@ import os
 import resource
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -100,6 +101,7 @@ def main() -> None:
     )
     parser.add_argument("--rows-per-texel", type=float, default=None)
     parser.add_argument("--material-iterations", type=int, default=None)
+    parser.add_argument("--smoothness", type=float, default=None)
     args = parser.parse_args()
     configure(None)
     rng = np.random.default_rng(0)
@@ -154,6 +156,8 @@ def main() -> None:
         opts.lighting_rows_per_texel = args.rows_per_texel
     if args.material_iterations:
         opts.material_iterations = args.material_iterations
+    if args.smoothness is not None:
+        opts.lighting = replace(opts.lighting, smoothness=args.smoothness)
     t0 = time.perf_counter()
     result = invert(transport, samples, opts)
     t_inverse = time.perf_counter() - t0
