@@ -102,6 +102,7 @@ def main() -> None:
     parser.add_argument("--rows-per-texel", type=float, default=None)
     parser.add_argument("--material-iterations", type=int, default=None)
     parser.add_argument("--smoothness", type=float, default=None)
+    parser.add_argument("--blend-l1", type=float, default=None)
     args = parser.parse_args()
     configure(None)
     rng = np.random.default_rng(0)
@@ -156,6 +157,8 @@ def main() -> None:
         opts.lighting_rows_per_texel = args.rows_per_texel
     if args.material_iterations:
         opts.material_iterations = args.material_iterations
+    if args.blend_l1 is not None:
+        opts.blend_l1 = args.blend_l1
     if args.smoothness is not None:
         opts.lighting = replace(opts.lighting, smoothness=args.smoothness)
     t0 = time.perf_counter()

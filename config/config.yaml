@@ -55,8 +55,9 @@ inverse:
   lighting_rows_per_texel: 8
   # Rounds of blending + materials per lighting step.
   material_iterations: 4
-  # L1 weight of the blending weights (relative).
-  blend_l1: 1.0e-3
+  # L1 weight of the blending weights (relative). 0: none; even 1e-3 moved the albedo (the
+  # Lambert weight) along directions the data barely constrain (docs/benchmarks.md).
+  blend_l1: 0.0
   # Gauge: mean diffuse albedo of the observed vertices.
   reference_albedo: 0.5
   specular_fraction: 0.05

@@ -93,6 +93,9 @@ class InverseOptions:
         lighting before it is re-estimated.
     blend_l1 : float
         Relative L1 weight of the blending weights (:func:`relight.reflectance.solve_blending`).
+        0 by default: on the Mitsuba scenes of ``docs/benchmarks.md`` even 1e-3 cost 1.9-3.4 dB
+        of albedo PSNR (it shifts the fit along the weakly constrained split between the
+        Lambert and the broad lobes) for no gain in relighting.
     reference_albedo : float
         The gauge: the mean diffuse albedo over the observed vertices, every channel.
     specular_fraction : float
@@ -111,7 +114,7 @@ class InverseOptions:
     lighting: LightingOptions = field(default_factory=LightingOptions)
     lighting_rows_per_texel: float = 8.0
     material_iterations: int = 4
-    blend_l1: float = 1e-3
+    blend_l1: float = 0.0
     reference_albedo: float = 0.5
     specular_fraction: float = 0.05
     chroma_weighted: bool = True

@@ -172,8 +172,8 @@ properties:
       blend_l1:
         type: number
         minimum: 0
-        description: L1 weight of the blending weights, relative to the per-vertex Gram's diagonal.
-        default: 1.0e-3
+        description: L1 weight of the blending weights, relative to the per-vertex Gram's diagonal (0, the default, adds none).
+        default: 0.0
       reference_albedo:
         type: number
         exclusiveMinimum: 0
