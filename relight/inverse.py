@@ -103,6 +103,9 @@ class InverseOptions:
     chroma_weighted : bool
         Chroma-weighted HSV features for the k-means (:func:`relight.reflectance.hsv_kmeans_init`).
     seed : int
+    min_irradiance : float
+        A vertex whose samples' Lambert response to a unit light is at most this fraction of
+        the median vertex's is left out (unobserved): its albedo would be the data over ~0.
     threads : int
         Lighting solves run at once, each on one BLAS thread; 0 uses every core this process
         may run on. The result does not depend on it.
@@ -120,6 +123,7 @@ class InverseOptions:
     chroma_weighted: bool = True
     seed: int = 0
     threads: int = 0
+    min_irradiance: float = 1e-3
 
     def __post_init__(self) -> None:
         if isinstance(self.lighting, dict):
@@ -142,6 +146,7 @@ class InverseOptions:
             "reference_albedo",
             "specular_fraction",
             "lighting_rows_per_texel",
+            "min_irradiance",
         ):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float):
@@ -368,6 +373,35 @@ def invert(
             "undetermined (leave them out)"
         )
     vertex = samples.vertex.astype(np.intp)
+    # A vertex that sees almost none of the sphere (its samples' Lambert response to a unit
+    # light is tiny: deep in a crevice, or occluded by geometry the camera missed) has an albedo
+    # the data cannot set: y / ~0. Its samples are left out and it counts as unobserved (filled
+    # from its neighbours later); kept, one such vertex can carry an albedo of 1e14 and, through
+    # the gauge on the mean albedo, scale every light by as much.
+    ones_hat = haar2d(np.ones((1, n, n)))[0]
+    unit_light = np.repeat(ones_hat[:, :, None], 3, axis=2)
+    lambert = np.zeros(n_v)
+    np.maximum.at(lambert, vertex, transport.basis_radiance(unit_light)[:, 0, 0])
+    seen = np.zeros(n_v, dtype=bool)
+    seen[vertex[used]] = True
+    floor = opts.min_irradiance * float(np.median(lambert[seen]))
+    weak = seen & (lambert <= floor)
+    if weak.any():
+        kappa = np.where(weak[vertex], 0.0, kappa)
+        used = kappa > 0
+        log.warning(
+            "inverse: %d of %d seen vertices see almost none of the sphere (unit-light response "
+            "<= %.3g x the median): their samples are left out",
+            int(weak.sum()),
+            int(seen.sum()),
+            opts.min_irradiance,
+        )
+        empty = [i for i, sl in enumerate(ranges) if not used[sl].any()]
+        if empty:
+            raise ValueError(
+                f"photos {empty} have samples only on vertices that see almost none of the "
+                "sphere: their lighting is undetermined (leave them out)"
+            )
     # Work in units where the median observation is 1 (ALGORITHMS.md 8.4); undone at the end.
     y_scale = float(np.median(samples.rgb[used])) or float(np.abs(samples.rgb[used]).max()) or 1.0
     y = np.where(used[:, None], samples.rgb / y_scale, 0.0).astype(np.float64)
@@ -388,10 +422,6 @@ def invert(
     labels, _, cluster_colours = refl.hsv_kmeans_init(
         colours, valid, opts.n_materials, seed=opts.seed, chroma_weighted=opts.chroma_weighted
     )
-    ones_hat = haar2d(np.ones((1, n, n)))[0]
-    unit_light = np.repeat(ones_hat[:, :, None], 3, axis=2)
-    lambert = np.zeros(n_v)
-    np.maximum.at(lambert, vertex, transport.basis_radiance(unit_light)[:, 0, 0])
     c, beta = refl.initial_materials(
         labels,
         cluster_colours,
