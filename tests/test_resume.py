@@ -65,6 +65,17 @@ def _jobs(text: str) -> tuple[dict[str, Job], set[str], list[int]]:
     return started, set(_FINISHED.findall(text)), offsets
 
 
+def _durations(benchmarks: Path) -> dict[str, float]:
+    """Shortest wall time of each rule in a run's Snakemake benchmark files (seconds)."""
+    out: dict[str, float] = {}
+    for tsv in benchmarks.rglob("*.tsv"):
+        rule = tsv.stem if tsv.parent == benchmarks else tsv.parent.name
+        lines = tsv.read_text().splitlines()
+        if len(lines) > 1:
+            out[rule] = min(out.get(rule, float("inf")), float(lines[1].split("\t")[0]))
+    return out
+
+
 def _planned(text: str) -> Counter[str]:
     """The run's own 'Job stats' table (its plan) as {rule: count}; the last one if several."""
     if "Job stats:" not in text:
@@ -175,6 +186,7 @@ class TestKillAndResume:
         workdir = clean.root / "resumed"
         workdir.mkdir()
         rng = np.random.default_rng(0)
+        durations = _durations(clean.base / "benchmarks")
         done: set[Job] = set()
         cut: set[Job] = set()  # the jobs the previous attempt's kill interrupted
         interrupted_total = 0
@@ -192,14 +204,18 @@ class TestKillAndResume:
                     start_new_session=True,
                 )
             killed = False
-            delay = float(rng.uniform(0.1, 1.0))
+            draw = float(rng.uniform(0.1, 1.0))
             inventory_done = ("inventory", "scene=given") in done
             while proc.poll() is None:
                 text = log.read_text()
-                _, _, offsets = _jobs(text)
+                running, _, offsets = _jobs(text)
                 first_done = _FINISHED.search(text)
                 if first_done and any(o > first_done.start() for o in offsets):
-                    time.sleep(delay)  # a new job is running: kill it mid-way
+                    # A new job is running: kill it mid-way, well before its end (at most a
+                    # quarter of its clean duration): a kill while Snakemake records a job
+                    # that has just finished is a race in Snakemake's bookkeeping, not ours.
+                    rule = list(running.values())[-1][0]
+                    time.sleep(min(draw, 0.25 * durations.get(rule, 0.0)))
                     if proc.poll() is None:
                         os.killpg(proc.pid, signal.SIGKILL)
                         killed = True
