@@ -376,8 +376,8 @@ def invert(
     # A vertex that sees almost none of the sphere (its samples' Lambert response to a unit
     # light is tiny: deep in a crevice, or occluded by geometry the camera missed) has an albedo
     # the data cannot set: y / ~0. Its samples are left out and it counts as unobserved (filled
-    # from its neighbours later); kept, one such vertex can carry an albedo of 1e14 and, through
-    # the gauge on the mean albedo, scale every light by as much.
+    # from its neighbours later); kept, such vertices take huge albedos and, through the gauge
+    # on the mean albedo, scale every light by as much (tests/test_inverse.py makes six).
     ones_hat = haar2d(np.ones((1, n, n)))[0]
     unit_light = np.repeat(ones_hat[:, :, None], 3, axis=2)
     lambert = np.zeros(n_v)
