@@ -106,6 +106,9 @@ class InverseOptions:
     min_irradiance : float
         A vertex whose samples' Lambert response to a unit light is at most this fraction of
         the median vertex's is left out (unobserved): its albedo would be the data over ~0.
+    max_albedo_ratio : float
+        A vertex whose diffuse albedo exceeds this multiple of the median (any channel) is left
+        out of the gauge and, at the end, counted as unobserved (filled from its neighbours).
     threads : int
         Lighting solves run at once, each on one BLAS thread; 0 uses every core this process
         may run on. The result does not depend on it.
@@ -124,6 +127,7 @@ class InverseOptions:
     seed: int = 0
     threads: int = 0
     min_irradiance: float = 1e-3
+    max_albedo_ratio: float = 100.0
 
     def __post_init__(self) -> None:
         if isinstance(self.lighting, dict):
@@ -147,6 +151,7 @@ class InverseOptions:
             "specular_fraction",
             "lighting_rows_per_texel",
             "min_irradiance",
+            "max_albedo_ratio",
         ):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float):
@@ -290,6 +295,21 @@ def _map_tasks(
             return [fn(t) for t in tasks]
         with ThreadPoolExecutor(max_workers=workers) as pool:
             return list(pool.map(fn, tasks))
+
+
+def _plausible(c: Float64Array, beta: Float64Array, valid: np.ndarray, ratio: float) -> np.ndarray:
+    """``valid`` less the vertices whose diffuse albedo exceeds ``ratio`` x the median of valid.
+
+    A vertex that sees only texels the lighting left at 0 fits any albedo (data over ~0); one
+    such vertex can outweigh all others in the mean that fixes the gauge (measured on Liberty:
+    one vertex at 1e18 x the median scaled every light by 1e14).
+    """
+    albedo = refl.vertex_weights(beta, c)[:, 0, :]
+    if not valid.any():
+        return valid
+    median = np.median(albedo[valid], axis=0)
+    runaway = (albedo > ratio * np.maximum(median, 1e-300)).any(axis=1)
+    return np.asarray(valid & ~runaway)
 
 
 def _lighting_subset(confidence: np.ndarray, limit: int, rng: np.random.Generator) -> np.ndarray:
@@ -536,7 +556,10 @@ def invert(
             t0 = time.perf_counter()
             c, _ = refl.solve_materials(a, y, weights_pc, vertex, beta, n_materials=c.shape[0])
             c, beta, scale = refl.fix_gauge(
-                c, beta, reference_albedo=opts.reference_albedo, valid=observed & blend.valid
+                c,
+                beta,
+                reference_albedo=opts.reference_albedo,
+                valid=_plausible(c, beta, observed & blend.valid, opts.max_albedo_ratio),
             )
             c, beta = refl.renormalise(c, beta)
             light /= scale[None, None, None, :]
@@ -588,7 +611,15 @@ def invert(
 
     # The final gauge over the vertices that end up fitted (the loop's set can be larger: a
     # vertex whose blending weights all went to 0 is no longer observed).
-    observed = observed & (beta > 0).any(axis=1)
+    fitted = observed & (beta > 0).any(axis=1)
+    observed = _plausible(c, beta, fitted, opts.max_albedo_ratio)
+    if (fitted & ~observed).any():
+        log.warning(
+            "inverse: %d vertices fitted albedos over %g x the median (they see only texels "
+            "the fit left dark); they count as unobserved and take their neighbours' values",
+            int((fitted & ~observed).sum()),
+            opts.max_albedo_ratio,
+        )
     c, beta, scale = refl.fix_gauge(c, beta, reference_albedo=opts.reference_albedo, valid=observed)
     c, beta = refl.renormalise(c, beta)
     light /= scale[None, None, None, :]

@@ -196,7 +196,8 @@ class TestInvert:
         """Vertices whose rows are ~0 (1e-12 of the others) would need an albedo of ~1e12.
 
         They are left unobserved, and the gauge (mean albedo 0.5) and the lights stay at the
-        scale of the scene (light scale within 10x of the fit without them).
+        scale of the scene (light scale within 10x of the fit without them), by either guard:
+        the unit-light response floor, or runaway albedos (> 100 x the median) left out.
         """
         t: Transport = problem["transport"]
         s: SampleSet = problem["samples"]
@@ -206,16 +207,19 @@ class TestInvert:
         row_scale = np.repeat(np.where(hit, 1e-12, 1.0), t.n_lobes).astype(np.float32)
         m = sp.csr_matrix(sp.diags(row_scale) @ m)
         dim = Transport(resolution=t.resolution, keep=t.keep, n_lobes=t.n_lobes, matrix=m)
-        opts = InverseOptions(n_materials=2, max_iterations=3)
-        ref = invert(t, s, opts)
-        res = invert(dim, s, opts)
-        assert not res.observed[dark].any() and res.observed.sum() == ref.observed.sum() - 6
-        ratio = np.array(res.gauge["light_scale_applied"]) / ref.gauge["light_scale_applied"]
-        assert np.all((ratio > 0.1) & (ratio < 10)), ratio
-        assert np.all(np.isfinite(res.light)) and res.light.max() < 10 * ref.light.max()
-        kept = res.observed
-        albedo = psnr_hdr(res.weights[kept, 0], problem["w_true"][kept, 0], scale=True)
-        assert albedo > 20.0, albedo
+        ref = invert(t, s, InverseOptions(n_materials=2, max_iterations=3))
+        # min_irradiance = 0: the second guard alone (runaway albedos out of the gauge) holds
+        for floor in (1e-3, 0.0):
+            opts = InverseOptions(n_materials=2, max_iterations=3, min_irradiance=floor)
+            res = invert(dim, s, opts)
+            assert not res.observed[dark].any()
+            assert res.observed.sum() == ref.observed.sum() - 6
+            ratio = np.array(res.gauge["light_scale_applied"]) / ref.gauge["light_scale_applied"]
+            assert np.all((ratio > 0.1) & (ratio < 10)), (floor, ratio)
+            assert np.all(np.isfinite(res.light)) and res.light.max() < 10 * ref.light.max()
+            kept = res.observed
+            albedo = psnr_hdr(res.weights[kept, 0], problem["w_true"][kept, 0], scale=True)
+            assert albedo > 20.0, (floor, albedo)
 
     def test_threads_do_not_change_the_result(self, problem):
         """Lighting solves on 1 and on 3 threads give the same fit, bit for bit."""
