@@ -40,11 +40,8 @@ def run_snakemake(workdir: Path, *args: str, check: bool = True) -> subprocess.C
     return proc
 
 
-def planned_jobs(proc: subprocess.CompletedProcess) -> dict[str, int]:
-    """The 'Job stats' table of a dry run as {rule: count}; empty when nothing is to be done."""
-    text = proc.stdout + proc.stderr
-    if "Nothing to be done" in text:
-        return {}
+def job_stats(text: str) -> dict[str, int]:
+    """The first 'Job stats' table in a Snakemake log as {rule: count} (``total`` left out)."""
     table = text.split("Job stats:", 1)[1]
     jobs = {}
     for line in table.splitlines()[3:]:
@@ -54,6 +51,14 @@ def planned_jobs(proc: subprocess.CompletedProcess) -> dict[str, int]:
         jobs[m.group(1)] = int(m.group(2))
     jobs.pop("total", None)
     return jobs
+
+
+def planned_jobs(proc: subprocess.CompletedProcess) -> dict[str, int]:
+    """The 'Job stats' table of a dry run as {rule: count}; empty when nothing is to be done."""
+    text = proc.stdout + proc.stderr
+    if "Nothing to be done" in text:
+        return {}
+    return job_stats(text)
 
 
 @pytest.fixture(scope="session")

@@ -25,7 +25,7 @@ import pytest
 import yaml
 
 from . import badinputs
-from .conftest import ROOT, SNAKEMAKE
+from .conftest import ROOT, SNAKEMAKE, job_stats
 
 # one xdist worker runs the module, so that the clean run happens once
 pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("resume")]
@@ -77,18 +77,8 @@ def _durations(benchmarks: Path) -> dict[str, float]:
 
 
 def _planned(text: str) -> Counter[str]:
-    """The run's own 'Job stats' table (its plan) as {rule: count}; the last one if several."""
-    if "Job stats:" not in text:
-        return Counter()
-    table = text.split("Job stats:")[1]
-    jobs: Counter[str] = Counter()
-    for line in table.splitlines()[3:]:
-        m = re.match(r"^(\S+)\s+(\d+)$", line.strip())
-        if not m:
-            break
-        jobs[m.group(1)] = int(m.group(2))
-    jobs.pop("total", None)
-    return jobs
+    """The run's own 'Job stats' table (its plan) as {rule: count}; empty if it printed none."""
+    return Counter(job_stats(text)) if "Job stats:" in text else Counter()
 
 
 def _digest(*paths: Path) -> dict[str, str]:
