@@ -102,6 +102,12 @@ def main() -> None:
     parser.add_argument("--rows-per-texel", type=float, default=None)
     parser.add_argument("--material-iterations", type=int, default=None)
     parser.add_argument("--smoothness", type=float, default=None)
+    parser.add_argument(
+        "--smoothness-grid",
+        type=lambda text: tuple(float(v) for v in text.split(",") if v),
+        default=None,
+        help="comma-separated candidates for hold-out selection ('' for a fixed weight)",
+    )
     parser.add_argument("--blend-l1", type=float, default=None)
     args = parser.parse_args()
     configure(None)
@@ -161,6 +167,8 @@ def main() -> None:
         opts.blend_l1 = args.blend_l1
     if args.smoothness is not None:
         opts.lighting = replace(opts.lighting, smoothness=args.smoothness)
+    if args.smoothness_grid is not None:
+        opts.lighting = replace(opts.lighting, smoothness_grid=args.smoothness_grid)
     t0 = time.perf_counter()
     result = invert(transport, samples, opts)
     t_inverse = time.perf_counter() - t0
@@ -191,6 +199,15 @@ def main() -> None:
         ("albedo PSNR (per-channel scale)", f"{albedo:.2f} dB"),
         ("peak resident memory", f"{peak_gib:.1f} GiB"),
     ]
+    chosen = [v for d in result.lighting for v in d.get("smoothness") or []]
+    if args.smoothness_grid:
+        values, counts = np.unique(np.round(np.log10(chosen), 2), return_counts=True)
+        rows.append(
+            (
+                "smoothness chosen in the last iteration (log10: solves)",
+                ", ".join(f"{v:g}: {c}" for v, c in zip(values, counts, strict=True)),
+            )
+        )
     for name, value in rows:
         print(f"| {name} | {value} |")
 

@@ -61,9 +61,15 @@ inverse:
   # Gauge: mean diffuse albedo of the observed vertices.
   reference_albedo: 0.5
   specular_fraction: 0.05
+  # Drop a specular basis BRDF whose share of the predicted radiance stays below this for two
+  # iterations (logged; 0: keep all).
+  drop_lobe_share: 1.0e-4
   seed: 0
   # Lighting QP: Laplacian weight (relative to max diag), robust loss, solver limits.
   smoothness: 1.0e-3
+  # Candidates for choosing it per photo and channel by hold-out validation ([]: fixed).
+  smoothness_grid: []
+  holdout_fraction: 0.2
   irls: l1
   irls_iterations: 2
   qp_tol: 1.0e-10

@@ -112,6 +112,11 @@ class InverseOptions:
     threads : int
         Lighting solves run at once, each on one BLAS thread; 0 uses every core this process
         may run on. The result does not depend on it.
+    drop_lobe_share : float
+        A specular basis BRDF whose share of the predicted radiance (summed over the used
+        samples) stays below this for two outer iterations in a row is dropped: its weights
+        are fixed at 0 and its transport rows are no longer read. 0 keeps every lobe. Lambert
+        is never dropped.
     """
 
     n_materials: int = 3
@@ -128,6 +133,7 @@ class InverseOptions:
     threads: int = 0
     min_irradiance: float = 1e-3
     max_albedo_ratio: float = 100.0
+    drop_lobe_share: float = 1e-4
 
     def __post_init__(self) -> None:
         if isinstance(self.lighting, dict):
@@ -152,6 +158,7 @@ class InverseOptions:
             "lighting_rows_per_texel",
             "min_irradiance",
             "max_albedo_ratio",
+            "drop_lobe_share",
         ):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float):
@@ -173,6 +180,8 @@ def options_from_config(inverse: dict[str, Any], n_materials: int) -> InverseOpt
         irls_iterations=cfg.pop("irls_iterations", 3),
         tol=cfg.pop("qp_tol", 1e-10),
         max_iter=cfg.pop("qp_max_iter", 200),
+        smoothness_grid=tuple(cfg.pop("smoothness_grid", ())),
+        holdout_fraction=cfg.pop("holdout_fraction", 0.2),
     )
     return InverseOptions(n_materials=n_materials, lighting=lighting, **cfg)
 
@@ -255,6 +264,9 @@ class InverseResult:
     gauge : dict
         How the light/albedo scale was fixed.
     seconds : dict of str to float
+    lobes_dropped : list of dict
+        Each drop of basis BRDFs (``options.drop_lobe_share``): the iteration, the lobe indices
+        and their shares of the predicted radiance.
     """
 
     light: Float64Array
@@ -271,6 +283,7 @@ class InverseResult:
     lighting: list[dict[str, Any]]
     gauge: dict[str, Any]
     seconds: dict[str, float]
+    lobes_dropped: list[dict[str, Any]] = field(default_factory=list)
 
 
 def photo_ranges(photo: np.ndarray, n_photos: int) -> list[slice]:
@@ -426,13 +439,18 @@ def invert(
     y_scale = float(np.median(samples.rgb[used])) or float(np.abs(samples.rgb[used]).max()) or 1.0
     y = np.where(used[:, None], samples.rgb / y_scale, 0.0).astype(np.float64)
     rng = np.random.default_rng(opts.seed)
-    per_photo = [transport.subset(sl) for sl in ranges]
+    per_photo_all = [transport.subset(sl) for sl in ranges]
     limit = math.ceil(opts.lighting_rows_per_texel * n * n)
     subsets = [_lighting_subset(kappa[sl], limit, rng) for sl in ranges]
-    light_rows = [
+    light_rows_all = [
         t if len(sub) == t.n_samples else t.subset(sub)
-        for t, sub in zip(per_photo, subsets, strict=True)
+        for t, sub in zip(per_photo_all, subsets, strict=True)
     ]
+    # The basis BRDFs in use (options.drop_lobe_share) and the rows of just those.
+    active = np.arange(n_b)
+    below = np.zeros(n_b, dtype=np.intp)
+    lobes_dropped: list[dict[str, Any]] = []
+    per_photo, light_rows = per_photo_all, light_rows_all
     workers = opts.threads or len(os.sched_getaffinity(0))
     seconds = {"init": 0.0, "lighting": 0.0, "basis": 0.0, "blending": 0.0, "materials": 0.0}
 
@@ -496,12 +514,15 @@ def invert(
             w_: Float64Array = w,
             light_: Float64Array = light,
             first: bool = iteration == 1,
+            active_: np.ndarray = active,
+            light_rows_: list[Transport] = light_rows,
         ) -> LightingResult:
             i_, ch_ = task
             sub_ = subsets[i_]
             sl_ = ranges[i_]
             # Densified once per photo and channel, read by every IRLS pass.
-            rows = light_rows[i_].combined(w_[vertex[sl_][sub_], :, ch_]).toarray()
+            w_rows = w_[vertex[sl_][sub_], :, ch_][:, active_]
+            rows = light_rows_[i_].combined(w_rows).toarray()
             return solve_lighting(
                 rows,
                 y[sl_][sub_][:, ch_],
@@ -526,6 +547,7 @@ def invert(
                 else diagnostics[i].get("condition"),
                 "kkt": [r.kkt for r in results],
                 "lambda": [r.lambda_ for r in results],
+                "smoothness": [r.smoothness for r in results],
                 "qp_iterations": [list(r.iterations) for r in results],
                 "residual_rms": [r.residual_rms * y_scale for r in results],
             }
@@ -536,7 +558,10 @@ def invert(
         objective = 0.0
         for i, sl in enumerate(ranges):
             light_hat = haar2d(light[i].transpose(2, 0, 1)).transpose(1, 2, 0)
-            a[sl] = per_photo[i].basis_radiance(light_hat)
+            if len(active) == n_b:
+                a[sl] = per_photo[i].basis_radiance(light_hat)
+            else:
+                a[sl, active] = per_photo[i].basis_radiance(light_hat)
         reweight(w)
         step_seconds["basis"] = time.perf_counter() - t0
 
@@ -555,6 +580,8 @@ def invert(
             step_seconds["blending"] += time.perf_counter() - t0
             t0 = time.perf_counter()
             c, _ = refl.solve_materials(a, y, weights_pc, vertex, beta, n_materials=c.shape[0])
+            if len(active) < n_b:  # dropped lobes have zero columns: keep them at 0
+                c[:, np.setdiff1d(np.arange(n_b), active)] = 0.0
             c, beta, scale = refl.fix_gauge(
                 c,
                 beta,
@@ -567,8 +594,38 @@ def invert(
             total_scale *= scale
             step_seconds["materials"] += time.perf_counter() - t0
 
-        # ---- objective ------------------------------------------------------------------
+        # ---- drop basis BRDFs that predict (almost) nothing ------------------------------
         w = refl.vertex_weights(beta, c)
+        if opts.drop_lobe_share > 0 and len(active) > 1:
+            contribution = np.zeros(n_b)
+            for sl in ranges:
+                part = np.abs(a[sl] * w[vertex[sl]]) * used[sl, None, None]
+                contribution += part.sum(axis=(0, 2))
+            share = contribution / max(float(contribution.sum()), np.finfo(float).tiny)
+            for b in active[1:]:
+                below[b] = below[b] + 1 if share[b] < opts.drop_lobe_share else 0
+            drop = [int(b) for b in active[1:] if below[b] >= 2]
+            if drop:
+                active = np.array([b for b in active if b not in drop])
+                c[:, drop] = 0.0
+                a[:, drop] = 0.0
+                w = refl.vertex_weights(beta, c)
+                per_photo = [t.lobes(active) for t in per_photo_all]
+                light_rows = [t.lobes(active) for t in light_rows_all]
+                lobes_dropped.append(
+                    {"iteration": iteration, "lobes": drop, "share": share[drop].tolist()}
+                )
+                log.info(
+                    "iteration %d: basis BRDFs %s predict %s of the radiance: dropped, "
+                    "%d of %d in use",
+                    iteration,
+                    drop,
+                    ", ".join(f"{v:.2g}" for v in share[drop]),
+                    len(active),
+                    n_b,
+                )
+
+        # ---- objective ------------------------------------------------------------------
         sq = 0.0
         for sl in ranges:
             r = residual(sl, w)
@@ -655,6 +712,7 @@ def invert(
         lighting=diagnostics,
         gauge=gauge,
         seconds=seconds,
+        lobes_dropped=lobes_dropped,
     )
 
 
@@ -762,6 +820,9 @@ def run_relight(
         "resolution": rows.resolution,
         "keep": rows.keep,
         "gauge": result.gauge,
+        "lobes_dropped": [
+            {**d, "names": [basis.names[b] for b in d["lobes"]]} for d in result.lobes_dropped
+        ],
         "seconds": {k: round(v, 3) for k, v in result.seconds.items()},
         "options": _options_dict(options),
     }

@@ -79,6 +79,11 @@ _REFINEMENTS = 2
 _SYMMETRY_TOL = 1e-10
 # The 1.4826 * MAD scale estimate and Huber's 95 %-efficiency constant (ALGORITHMS.md 5.3).
 _MAD_TO_SIGMA = 1.4826
+# Smoothness selection (LightingOptions.smoothness_grid): the hold-out rows are a fixed random
+# subset (seeded, so a call is reproducible); with fewer hold-out or training rows than this the
+# fixed smoothness is used.
+_HOLDOUT_SEED = 20090620
+_MIN_HOLDOUT_ROWS = 32
 
 
 class LaplacianKind(enum.StrEnum):
@@ -910,6 +915,15 @@ class LightingOptions:
         Most active-set iterations (Cholesky factorisations) per QP solve.
     chunk : int
         Rows per streamed block.
+    smoothness_grid : tuple of float
+        Candidate relative Laplacian weights. Empty (the default): every call uses
+        ``smoothness``. Otherwise each call picks its weight by hold-out validation: the first
+        pass is solved on the rows outside a fixed random ``holdout_fraction`` of them for every
+        candidate, the candidate whose lighting predicts the held-out rows with the least robust
+        loss wins, and every pass then uses it on all rows
+        (:func:`solve_lighting`, Notes).
+    holdout_fraction : float
+        Fraction of the rows of positive confidence held out for the selection, in (0, 0.5].
     """
 
     smoothness: float = 1e-3
@@ -922,9 +936,27 @@ class LightingOptions:
     tol: float = 1e-10
     max_iter: int = 200
     chunk: int = 4096
+    smoothness_grid: tuple[float, ...] = ()
+    holdout_fraction: float = 0.2
 
     def __post_init__(self) -> None:
         self.laplacian = _enum_value(LaplacianKind, self.laplacian, "laplacian")
+        grid = self.smoothness_grid
+        if isinstance(grid, str) or not isinstance(grid, tuple | list):
+            raise ValueError(f"smoothness_grid={grid!r} but expected a sequence of numbers")
+        for value in grid:
+            if (
+                isinstance(value, bool)
+                or not isinstance(value, float | int)
+                or not (math.isfinite(value) and value > 0)
+            ):
+                raise ValueError(
+                    f"smoothness_grid={grid!r} but expected finite numbers > 0 (got {value!r})"
+                )
+        self.smoothness_grid = tuple(sorted((float(v) for v in grid), reverse=True))
+        h = self.holdout_fraction
+        if isinstance(h, bool) or not isinstance(h, float | int) or not 0 < h <= 0.5:
+            raise ValueError(f"holdout_fraction={h!r} but expected a number in (0, 0.5]")
         self.irls = _enum_value(IRLS, self.irls, "irls")
         for name in ("smoothness", "l1_epsilon", "huber_k", "tol"):
             value = getattr(self, name)
@@ -971,7 +1003,14 @@ class LightingResult:
     n_rows : int
         Rows used (confidence > 0).
     seconds : dict of str to float
-        Total wall time of ``gram``, ``solve``, ``residual`` and ``condition``.
+        Total wall time of ``gram``, ``solve``, ``residual``, ``condition`` and ``select``.
+    smoothness : float
+        The relative Laplacian weight used (``options.smoothness``, or the one selected from
+        ``options.smoothness_grid``).
+    holdout_loss : tuple of float
+        With a grid: the robust loss on the held-out rows of each candidate, in the grid's
+        (descending) order, divided by the held-out confidence; NaN for a candidate whose
+        solve failed. Empty otherwise.
     """
 
     light: Float64Array
@@ -983,6 +1022,8 @@ class LightingResult:
     condition: float
     n_rows: int
     seconds: dict[str, float] = field(default_factory=dict)
+    smoothness: float = math.nan
+    holdout_loss: tuple[float, ...] = ()
 
 
 def _huber_delta(ru: Float64Array, options: LightingOptions, eps: float) -> float:
@@ -1147,6 +1188,19 @@ def solve_lighting(
     ``n = 32``, prediction error 0.10 with ``"none"``, 0.012 with ``"l1"``). Judge the
     lighting by what it predicts, not by the map.
 
+    With ``options.smoothness_grid`` the weight is chosen per call by hold-out validation
+    before the passes: a fixed random ``holdout_fraction`` of the used rows is set aside, the
+    first pass's QP is solved on the others for each candidate (smoothest first, each
+    warm-started from the last; one extra Gram), and the held-out rows' confidence-weighted
+    robust loss scores each lighting; the least wins and serves every pass on all rows. (The
+    "one standard error" rule, the smoothest candidate within one standard error of the
+    least, was tried and rejected: on 3000 rows of a sun-lit sky at n = 8 with 20 % noise it
+    chose 1e-3, whose prediction error is 2.6 x that of the least loss's 1e-4.) Hold-out rows
+    share the photo's model error, so this guards against noise, not against a wrong model.
+    A fixed weight suits one kind of data only: the right weight for exact synthetic rows
+    under a sun (1e-5: a 1e-3 weight blurs the sun and predicts with 17 x the error) overfits
+    Mitsuba's photos (there 1e-3 to 1e-2 relight best; docs/benchmarks.md).
+
     References
     ----------
     .. [1] T. Haber, C. Fuchs, P. Bekaert, H.-P. Seidel, M. Goesele, H. P. A. Lensch,
@@ -1232,7 +1286,50 @@ def solve_lighting(
     # Smoothed-L1 weights need only the row's own residual, so reweighting is fused into the
     # next pass's Gram (one read of the rows per pass); Huber's delta needs all residuals first.
     fuse = opts.irls is IRLS.L1
-    seconds = {"gram": 0.0, "solve": 0.0, "residual": 0.0, "condition": 0.0}
+    seconds = {"gram": 0.0, "solve": 0.0, "residual": 0.0, "condition": 0.0, "select": 0.0}
+
+    def select(x_start: Float64Array) -> tuple[float, tuple[float, ...], Float64Array]:
+        """Hold-out choice of the relative smoothness (Notes); falls back to the fixed one."""
+        rng = np.random.default_rng(_HOLDOUT_SEED)
+        hold = used & (rng.random(m) < opts.holdout_fraction)
+        train = used & ~hold
+        if min(int(hold.sum()), int(train.sum())) < _MIN_HOLDOUT_ROWS:
+            return opts.smoothness, (), x_start
+        h_t, g_t, st = _gram(source, y, np.where(train, kappa, 0.0), opts.chunk)
+        max_d = st.max_diag
+        if t_mat is not None or fast_haar:
+            h_t, g_t = to_pixels(h_t, g_t)
+            h_t = 0.5 * (h_t + h_t.T)
+            max_d = float(np.diag(h_t).max())
+        w_hold = kappa[hold] / float(kappa[hold].sum())
+        losses: list[float] = []
+        lights: list[Float64Array] = []
+        x_w = x_start
+        for s_ in opts.smoothness_grid:  # descending: the smoothest first
+            h_s = h_t.copy()
+            h_s[q.row, q.col] += s_ * max_d * q.data
+            try:
+                qp_s = solve_nonneg_qp(h_s, g_t, x0=x_w, tol=opts.tol, max_iter=opts.max_iter)
+            except RuntimeError:  # missed its KKT tolerance: not a candidate
+                losses.append(math.nan)
+                lights.append(x_w)
+                continue
+            x_w = qp_s.x
+            r_s = _predict(source, coefficients(x_w), m) - y
+            losses.append(float(w_hold @ robust_loss(r_s, hold, opts, eps)[hold]))
+            lights.append(x_w)
+        if all(math.isnan(v) for v in losses):
+            return opts.smoothness, tuple(losses), x_start
+        # The least loss; nanargmin keeps the first (smoothest) of equal ones.
+        best = int(np.nanargmin(losses))
+        return opts.smoothness_grid[best], tuple(losses), lights[best]
+
+    smoothness = opts.smoothness
+    holdout_loss: tuple[float, ...] = ()
+    if opts.smoothness_grid:
+        t0 = time.perf_counter()
+        smoothness, holdout_loss, x = select(x)
+        seconds["select"] = time.perf_counter() - t0
     omega = used.astype(np.float64)
     iterations: list[int] = []
     r = np.zeros(m)
@@ -1268,7 +1365,7 @@ def solve_lighting(
             max_diag = float(np.diag(h).max())
             seconds["gram"] += time.perf_counter() - t0
         seconds["gram"] += stats.seconds
-        lam = opts.smoothness * max_diag
+        lam = smoothness * max_diag
         if lam > 0:
             h[q.row, q.col] += lam * q.data
         t0 = time.perf_counter()
@@ -1297,4 +1394,6 @@ def solve_lighting(
         condition=condition,
         n_rows=n_used,
         seconds=seconds,
+        smoothness=smoothness,
+        holdout_loss=holdout_loss,
     )

@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 import scipy.sparse as sp
 
 from relight import sphere
@@ -165,6 +166,25 @@ class Transport:
             rows = (idx[:, None] * self.n_lobes + np.arange(self.n_lobes)).ravel()
             sub = self.matrix[rows]
         return Transport(self.resolution, self.keep, self.n_lobes, sp.csr_matrix(sub))
+
+    def lobes(self, keep: npt.ArrayLike) -> Transport:
+        """The rows of the basis BRDFs ``keep`` (indices, in the order given; copies).
+
+        Raises
+        ------
+        ValueError
+            If ``keep`` is empty or holds an index outside ``[0, n_lobes)`` or a repeat.
+        """
+        idx = np.asarray(keep, dtype=np.int64).ravel()
+        if idx.size == 0 or idx.min() < 0 or idx.max() >= self.n_lobes:
+            raise ValueError(f"keep={idx.tolist()} but expected indices in [0, {self.n_lobes})")
+        if np.unique(idx).size != idx.size:
+            raise ValueError(f"keep={idx.tolist()} holds a repeated lobe")
+        rows = (np.arange(self.n_samples)[:, None] * self.n_lobes + idx).ravel()
+        sub = sp.csr_matrix(self.matrix[rows])
+        return Transport(
+            self.resolution, self.keep, int(idx.size), sub, dict(self.seconds), self.sample_index
+        )
 
     def basis_radiance(self, light_hat: np.ndarray) -> np.ndarray:
         """Radiance (k, B, 3) of every basis BRDF with unit weight under Haar lighting (n, n, 3)."""

@@ -111,6 +111,22 @@ class TestTransportLayout:
             view.matrix.toarray(), t.matrix[10 * t.n_lobes : 20 * t.n_lobes].toarray()
         )
 
+    def test_lobes_selects_each_samples_rows_of_those_lobes(self, problem):
+        t: Transport = problem["transport"]
+        sub = t.lobes([2, 0])
+        assert (sub.n_lobes, sub.n_samples) == (2, t.n_samples)
+        for k, b in enumerate((2, 0)):
+            assert (sub.rows[k] != t.rows[b]).nnz == 0
+        w = np.random.default_rng(1).uniform(size=(t.n_samples, 2))
+        full_w = np.zeros((t.n_samples, t.n_lobes))
+        full_w[:, [2, 0]] = w
+        np.testing.assert_allclose(
+            sub.combined(w).toarray(), t.combined(full_w).toarray(), rtol=1e-6, atol=1e-9
+        )
+        for bad in ([], [0, 3], [1, 1]):
+            with pytest.raises(ValueError, match="keep="):
+                t.lobes(bad)
+
     def test_save_load_round_trip(self, problem, tmp_path):
         t: Transport = problem["transport"]
         index = np.arange(t.n_samples) * 2
@@ -221,6 +237,45 @@ class TestInvert:
             albedo = psnr_hdr(res.weights[kept, 0], problem["w_true"][kept, 0], scale=True)
             assert albedo > 20.0, (floor, albedo)
 
+    def test_a_lobe_that_predicts_nothing_is_dropped_without_changing_the_fit(self, problem):
+        """A diffuse truth: Phong 50's share falls to 0 and it is dropped after two iterations.
+
+        The fit with it dropped equals the fit that keeps it (RMSE and weights to 1e-6); its
+        weights are exactly 0. Phong 500 keeps a small weight (max 0.009): not dropped.
+        """
+        t: Transport = problem["transport"]
+        s: SampleSet = problem["samples"]
+        w_true = problem["w_true"].copy()
+        w_true[:, 1:] = 0.0
+        rgb = np.zeros_like(s.rgb)
+        for i, sl in enumerate(photo_ranges(s.photo, s.n_photos)):
+            hat = haar2d(problem["lights"][i].transpose(2, 0, 1)).transpose(1, 2, 0)
+            rgb[sl] = t.subset(sl).radiance(hat, w_true[s.vertex[sl]])
+        diffuse = SampleSet(
+            vertex=s.vertex,
+            photo=s.photo,
+            rgb=rgb,
+            confidence=s.confidence,
+            n_vertices=s.n_vertices,
+            n_photos=s.n_photos,
+        )
+        fits = [
+            invert(
+                t,
+                diffuse,
+                InverseOptions(n_materials=2, max_iterations=8, tol=1e-7, drop_lobe_share=share),
+            )
+            for share in (1e-4, 0.0)
+        ]
+        dropped, kept = fits
+        assert [d["lobes"] for d in dropped.lobes_dropped] == [[1]]
+        assert kept.lobes_dropped == []
+        assert np.all(dropped.weights[:, 1] == 0) and np.all(dropped.c[:, 1] == 0)
+        assert dropped.history[-1]["rmse"] == pytest.approx(kept.history[-1]["rmse"], rel=1e-6)
+        np.testing.assert_allclose(dropped.weights, kept.weights, rtol=1e-6, atol=1e-9)
+        with pytest.raises(ValueError, match="drop_lobe_share"):
+            InverseOptions(drop_lobe_share=-1.0)
+
     def test_threads_do_not_change_the_result(self, problem):
         """Lighting solves on 1 and on 3 threads give the same fit, bit for bit."""
         results = [
@@ -290,6 +345,10 @@ class TestInvert:
         )
         assert opts.n_materials == 4 and opts.max_iterations == 3
         assert opts.lighting.smoothness == 1e-4 and opts.lighting.irls is IRLS.HUBER
+        assert opts.lighting.smoothness_grid == ()
+        grid = options_from_config({"smoothness_grid": [1e-4, 1e-2], "holdout_fraction": 0.1}, 2)
+        assert grid.lighting.smoothness_grid == (1e-2, 1e-4)
+        assert grid.lighting.holdout_fraction == 0.1
         with pytest.raises(ValueError, match="max_iterations"):
             InverseOptions(max_iterations=0)
 

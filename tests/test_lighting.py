@@ -764,3 +764,108 @@ class TestLightingTiming:
             f"prediction error {pred:.4f}"
         )
         assert r.kkt <= 1e-10
+
+
+class TestSmoothnessSelection:
+    """``LightingOptions.smoothness_grid``: the weight chosen by hold-out validation."""
+
+    GRID = (1e-1, 1e-2, 1e-3, 1e-4, 1e-5, 1e-6)
+
+    @staticmethod
+    def sunlit(noise: float, m: int = 3000, n: int = 8, seed: int = 5):
+        rng = np.random.default_rng(seed)
+        rows = realistic_rows(rng, m, n).astype(np.float64)
+        clean = rows @ sky_with_sun(n)
+        return n, rows, clean, clean * (1.0 + noise * rng.normal(size=m))
+
+    @pytest.mark.parametrize("noise", [0.01, 0.2])
+    def test_sun_is_resolved_better_than_with_the_fixed_weight(self, noise):
+        # Measured: prediction error 0.0009 (1 %) and 0.021 (20 %) selected, against 0.068 and
+        # 0.055 with the fixed 1e-3 that blurs the sun.
+        n, rows, clean, y = self.sunlit(noise)
+        chosen = solve_lighting(
+            rows, y, np.ones(y.size), n, LightingOptions(smoothness_grid=self.GRID)
+        )
+        fixed = solve_lighting(rows, y, np.ones(y.size), n, LightingOptions())
+        err_chosen = rel_err(rows @ chosen.light.ravel(), clean)
+        err_fixed = rel_err(rows @ fixed.light.ravel(), clean)
+        assert chosen.smoothness < 1e-3
+        assert err_chosen < 0.5 * err_fixed
+
+    def test_noisier_rows_never_choose_a_rougher_map(self):
+        chosen = []
+        for noise in (0.001, 0.05, 0.2):
+            n, rows, _, y = self.sunlit(noise)
+            r = solve_lighting(
+                rows, y, np.ones(y.size), n, LightingOptions(smoothness_grid=self.GRID)
+            )
+            chosen.append(r.smoothness)
+        assert chosen == sorted(chosen)
+        assert chosen[0] < chosen[-1]
+
+    def test_a_smooth_truth_with_few_noisy_rows_chooses_a_smooth_map(self):
+        # 200 rows for 64 unknowns, 30 % noise, a sky without a sun: roughness only fits noise.
+        rng = np.random.default_rng(7)
+        n = 8
+        rows = realistic_rows(rng, 200, n).astype(np.float64)
+        dirs = sphere.oct_texel_directions(n).reshape(-1, 3)
+        truth = 1.0 + 0.5 * dirs[:, 2]
+        clean = rows @ truth
+        y = clean * (1.0 + 0.3 * rng.normal(size=200))
+        opts = LightingOptions(smoothness_grid=self.GRID)
+        r = solve_lighting(rows, y, np.ones(200), n, opts)
+        rough = solve_lighting(rows, y, np.ones(200), n, LightingOptions(smoothness=1e-6))
+        assert r.smoothness >= 1e-3
+        assert rel_err(r.light, truth) < 0.5 * rel_err(rough.light, truth)
+
+    def test_losses_lambda_and_determinism(self):
+        n, rows, _, y = self.sunlit(0.05)
+        opts = LightingOptions(smoothness_grid=self.GRID[::-1])  # any order; sorted descending
+        assert opts.smoothness_grid == self.GRID
+        a = solve_lighting(rows, y, np.ones(y.size), n, opts)
+        b = solve_lighting(rows, y, np.ones(y.size), n, opts)
+        np.testing.assert_array_equal(a.light, b.light)
+        assert len(a.holdout_loss) == len(self.GRID)
+        assert a.holdout_loss[self.GRID.index(a.smoothness)] == min(a.holdout_loss)
+        # lambda is the chosen relative weight times the all-rows Gram's largest diagonal
+        fixed = solve_lighting(
+            rows, y, np.ones(y.size), n, LightingOptions(smoothness=a.smoothness)
+        )
+        assert a.lambda_ == pytest.approx(fixed.lambda_, rel=1e-12)
+        np.testing.assert_allclose(a.light, fixed.light, rtol=1e-6, atol=1e-9 * a.light.max())
+        assert a.seconds["select"] > 0 and fixed.seconds["select"] == 0
+
+    def test_too_few_rows_fall_back_to_the_fixed_weight(self):
+        n, rows, _, y = self.sunlit(0.05, m=100)
+        r = solve_lighting(rows, y, np.ones(100), n, LightingOptions(smoothness_grid=self.GRID))
+        assert r.smoothness == 1e-3 and r.holdout_loss == ()
+
+    def test_zero_confidence_rows_are_never_held_out_or_read(self):
+        n, rows, _, y = self.sunlit(0.05)
+        kappa = np.ones(y.size)
+        kappa[::3] = 0.0
+        rows_nan, y_nan = rows.copy(), y.copy()
+        rows_nan[::3] = np.nan
+        y_nan[::3] = np.nan
+        opts = LightingOptions(smoothness_grid=self.GRID)
+        a = solve_lighting(rows, y, kappa, n, opts)
+        b = solve_lighting(rows_nan, y_nan, kappa, n, opts)
+        np.testing.assert_array_equal(a.light, b.light)
+        assert np.all(np.isfinite(a.holdout_loss))
+
+    @pytest.mark.parametrize(
+        ("kwargs", "match"),
+        [
+            ({"smoothness_grid": "1e-3"}, "smoothness_grid='1e-3' but expected a sequence"),
+            ({"smoothness_grid": (1e-3, 0.0)}, r"expected finite numbers > 0 \(got 0.0\)"),
+            ({"smoothness_grid": (float("inf"),)}, "got inf"),
+            (
+                {"holdout_fraction": 0.0},
+                r"holdout_fraction=0.0 but expected a number in \(0, 0.5\]",
+            ),
+            ({"holdout_fraction": 0.7}, "holdout_fraction=0.7"),
+        ],
+    )
+    def test_invalid(self, kwargs, match):
+        with pytest.raises(ValueError, match=match):
+            LightingOptions(**kwargs)

@@ -196,6 +196,28 @@ properties:
         minimum: 0
         description: Laplacian weight of the lighting QP relative to the largest diagonal entry of its Gram.
         default: 1.0e-3
+      drop_lobe_share:
+        type: number
+        minimum: 0
+        description: >
+          A specular basis BRDF whose share of the predicted radiance stays below this for two
+          outer iterations is dropped (weights fixed at 0, its transport rows no longer read);
+          0 keeps every lobe.
+        default: 1.0e-4
+      smoothness_grid:
+        type: array
+        items: {type: number, exclusiveMinimum: 0}
+        description: >
+          Candidate relative Laplacian weights; when not empty, each photo and channel's
+          lighting solve picks one by hold-out validation on its own samples (smoothness is
+          then unused).
+        default: []
+      holdout_fraction:
+        type: number
+        exclusiveMinimum: 0
+        maximum: 0.5
+        description: Fraction of a lighting solve's samples held out to choose the smoothness.
+        default: 0.2
       irls:
         type: string
         enum: [l1, huber, none]
