@@ -33,7 +33,7 @@ import os
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -81,7 +81,9 @@ class InverseOptions:
     tol : float
         Stop when the robust objective falls by less than this fraction in one iteration.
     lighting : LightingOptions
-        The lighting QP (smoothness, IRLS, solver tolerance and iteration cap).
+        The lighting QP (smoothness, IRLS, solver tolerance and iteration cap). With a
+        ``smoothness_grid``, each outer iteration chooses every photo's weight by hold-out
+        validation on its green channel and reuses it for red and blue.
     lighting_rows_per_texel : float
         Most samples per photo in the lighting step, as a multiple of the ``n^2`` unknowns of
         a map, drawn at random once (seeded) from those of positive confidence; 0 uses all.
@@ -510,14 +512,14 @@ def invert(
         t0 = time.perf_counter()
 
         def lighting_task(
-            task: tuple[int, int],
+            task: tuple[int, int, LightingOptions],
             w_: Float64Array = w,
             light_: Float64Array = light,
             first: bool = iteration == 1,
             active_: np.ndarray = active,
             light_rows_: list[Transport] = light_rows,
         ) -> LightingResult:
-            i_, ch_ = task
+            i_, ch_, lighting_ = task
             sub_ = subsets[i_]
             sl_ = ranges[i_]
             # Densified once per photo and channel, read by every IRLS pass.
@@ -528,14 +530,26 @@ def invert(
                 y[sl_][sub_][:, ch_],
                 kappa[sl_][sub_],
                 n,
-                opts.lighting,
+                lighting_,
                 x0=light_[i_, :, :, ch_],
                 transform="haar",
                 estimate_condition=first,
             )
 
-        tasks = [(i, ch) for i in range(n_i) for ch in range(3)]
-        solved = _map_tasks(lighting_task, tasks, workers)
+        if opts.lighting.smoothness_grid:
+            # The smoothness is chosen per photo on green (hold-out validation) and reused
+            # for red and blue: a third of the selection's cost.
+            green = _map_tasks(lighting_task, [(i, 1, opts.lighting) for i in range(n_i)], workers)
+            fixed = [
+                replace(opts.lighting, smoothness=r.smoothness, smoothness_grid=()) for r in green
+            ]
+            others = _map_tasks(
+                lighting_task, [(i, ch, fixed[i]) for i in range(n_i) for ch in (0, 2)], workers
+            )
+            solved = [r for i in range(n_i) for r in (others[2 * i], green[i], others[2 * i + 1])]
+        else:
+            tasks = [(i, ch, opts.lighting) for i in range(n_i) for ch in range(3)]
+            solved = _map_tasks(lighting_task, tasks, workers)
         for i in range(n_i):
             results = solved[3 * i : 3 * i + 3]
             for ch, res in enumerate(results):

@@ -276,6 +276,20 @@ class TestInvert:
         with pytest.raises(ValueError, match="drop_lobe_share"):
             InverseOptions(drop_lobe_share=-1.0)
 
+    def test_smoothness_grid_is_chosen_per_photo_and_shared_by_its_channels(self, problem):
+        """Each photo's weight comes from the grid, on green, and serves all three channels."""
+        grid = (1e-2, 1e-3, 1e-4, 1e-5, 1e-6)
+        opts = InverseOptions(
+            n_materials=2, max_iterations=2, lighting=LightingOptions(smoothness_grid=grid)
+        )
+        res = invert(problem["transport"], problem["samples"], opts)
+        chosen = [d["smoothness"] for d in res.lighting]
+        assert all(len(set(c)) == 1 and c[0] in grid for c in chosen)
+        assert len({c[0] for c in chosen}) > 1  # measured: 1e-5 to 1e-2 over the 8 photos
+        lam = [d["lambda"] for d in res.lighting]
+        assert all(v > 0 for row in lam for v in row)
+        assert np.all(np.isfinite(res.light)) and np.all(np.isfinite(res.weights))
+
     def test_threads_do_not_change_the_result(self, problem):
         """Lighting solves on 1 and on 3 threads give the same fit, bit for bit."""
         results = [
