@@ -437,6 +437,8 @@ def invert(
                 f"photos {empty} have samples only on vertices that see almost none of the "
                 "sphere: their lighting is undetermined (leave them out)"
             )
+    if not np.any(samples.rgb[used] > 0):
+        raise ValueError("every sample of positive confidence is 0 (black photos?): nothing to fit")
     # Work in units where the median observation is 1 (ALGORITHMS.md 8.4); undone at the end.
     y_scale = float(np.median(samples.rgb[used])) or float(np.abs(samples.rgb[used]).max()) or 1.0
     y = np.where(used[:, None], samples.rgb / y_scale, 0.0).astype(np.float64)
@@ -697,6 +699,26 @@ def invert(
     a /= scale[None, None, :].astype(np.float32)
     total_scale *= scale
     w = refl.vertex_weights(beta, c)
+    if observed.any():
+        mean_albedo = w[observed, 0].mean(axis=0)
+        unmet = [
+            "RGB"[ch]
+            for ch in range(3)
+            if not math.isclose(float(mean_albedo[ch]), opts.reference_albedo, rel_tol=1e-6)
+        ]
+        if unmet:
+            log.warning(
+                "inverse: the gauge (mean albedo %g) is not met in channel(s) %s: mean %s; "
+                "such a channel carries (almost) no signal, and its lights are undetermined",
+                opts.reference_albedo,
+                ", ".join(unmet),
+                np.array2string(mean_albedo, precision=3),
+            )
+            gauge_unmet = unmet
+        else:
+            gauge_unmet = []
+    else:
+        gauge_unmet = ["R", "G", "B"]
     photo_rmse = np.zeros((n_i, 3))
     for i, sl in enumerate(ranges):
         r = residual(sl, w)
@@ -710,6 +732,7 @@ def invert(
         "reference_albedo": opts.reference_albedo,
         "light_scale_applied": total_scale.tolist(),
         "observation_scale": y_scale,
+        "unmet_channels": gauge_unmet,
     }
     return InverseResult(
         light=light * y_scale,

@@ -290,6 +290,42 @@ class TestInvert:
         assert all(v > 0 for row in lam for v in row)
         assert np.all(np.isfinite(res.light)) and np.all(np.isfinite(res.weights))
 
+    def test_black_samples_are_refused(self, problem):
+        s: SampleSet = problem["samples"]
+        black = SampleSet(
+            vertex=s.vertex,
+            photo=s.photo,
+            rgb=np.zeros_like(s.rgb),
+            confidence=s.confidence,
+            n_vertices=s.n_vertices,
+            n_photos=s.n_photos,
+        )
+        with pytest.raises(ValueError, match="every sample of positive confidence is 0"):
+            invert(problem["transport"], black, InverseOptions(n_materials=2))
+
+    def test_a_channel_without_signal_is_reported(self, problem, caplog):
+        """Blue 0 in every sample: its albedo cannot reach the gauge; a warning says so."""
+        s: SampleSet = problem["samples"]
+        rgb = s.rgb.copy()
+        rgb[:, 2] = 0.0
+        no_blue = SampleSet(
+            vertex=s.vertex,
+            photo=s.photo,
+            rgb=rgb,
+            confidence=s.confidence,
+            n_vertices=s.n_vertices,
+            n_photos=s.n_photos,
+        )
+        with caplog.at_level("WARNING", logger="relight.inverse"):
+            res = invert(
+                problem["transport"], no_blue, InverseOptions(n_materials=2, max_iterations=2)
+            )
+        assert res.gauge["unmet_channels"] == ["B"]
+        assert "not met in channel(s) B" in caplog.text
+        assert np.all(np.isfinite(res.light)) and np.all(res.light[..., 2] == 0)
+        ok = invert(problem["transport"], s, InverseOptions(n_materials=2, max_iterations=2))
+        assert ok.gauge["unmet_channels"] == []
+
     def test_threads_do_not_change_the_result(self, problem):
         """Lighting solves on 1 and on 3 threads give the same fit, bit for bit."""
         results = [

@@ -317,15 +317,10 @@ class TestDarkPhotos:
         assert np.all(ratio <= 20), ratio
 
     def test_all_zero_observations(self, corpus: Corpus) -> None:
-        """Every observation 0: finite, and either refused (ValueError) or nothing observed
-        with zero lights (what it does today: no vertex observed, no warning)."""
+        """Every observation 0 (black photos): refused with a clear ValueError."""
         s = corpus.scene
-        try:
-            res = invert(s.transport, s.samples(np.zeros_like(s.clean)), default_options())
-        except ValueError:
-            return
-        assert not nonfinite(res)
-        assert not res.observed.any() and np.all(res.light == 0)
+        with pytest.raises(ValueError, match="every sample of positive confidence is 0"):
+            invert(s.transport, s.samples(np.zeros_like(s.clean)), default_options())
 
     def test_global_exposure_is_a_gauge(self, corpus: Corpus, report) -> None:
         """Every clean observation x 1e-6: the clean fit up to the scale and rounding.
