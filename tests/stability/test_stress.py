@@ -301,8 +301,9 @@ class TestDarkPhotos:
         strict=True,
         reason="a channel with almost no signal (every photo dark, < 1 % of green samples "
         "non-zero): the green light runs away to ~2e3 x the data while every observed "
-        "vertex's green albedo is 0, so the gauge (mean albedo 0.5 per channel) silently "
-        "fails; docs/benchmarks.md, stability section",
+        "vertex's green albedo is 0, so the gauge (mean albedo 0.5 per channel) fails (the "
+        "fit warns and lists it in gauge.unmet_channels; the lights are not bounded yet); "
+        "docs/benchmarks.md, stability section",
     )
     def test_every_photo_dark_light_stays_at_data_scale(self, corpus: Corpus) -> None:
         """Per channel, the largest light <= 20 x (largest observation / reference albedo)
