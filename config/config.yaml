@@ -18,7 +18,8 @@ linearise:
   dilate_px: 2
 
 visibility:
-  # Octahedral map side (n x n directions per vertex).
+  # Octahedral map side (n x n directions per vertex), or auto: from the sharpest lobe of the
+  # scene's basis (Lambert only 16, Phong N = 50 32, N >= 200 64; relight/mapres.py).
   resolution: 32
   # Rays per texel side (1: one bit per texel; more: visible fraction).
   supersample: 1

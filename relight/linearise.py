@@ -32,6 +32,7 @@ __all__ = [
     "Encoding",
     "LinearImage",
     "LineariseOptions",
+    "decoding_summary",
     "invalid_mask",
     "linear_to_srgb",
     "linearise",
@@ -357,6 +358,41 @@ def linearise(
         "valid": int(np.count_nonzero(valid)),
     }
     return LinearImage(rgb=rgb, valid=valid, stats=stats)
+
+
+def decoding_summary(photo: Photo, options: LineariseOptions | None = None) -> str:
+    """One line saying how :func:`linearise` treats a photo: decoded, or passed through.
+
+    Parameters
+    ----------
+    photo : Photo
+    options : LineariseOptions, optional
+
+    Returns
+    -------
+    str
+        For example ``"8-bit sRGB: decoded to linear, overexposed at code >= 0.98"`` or
+        ``"32-bit float (EXR/HDR, linear): sRGB decoding skipped, pixels passed through; saturation
+        mask only (>= 20)"``; the job log prints it, so a skipped decoding is visible.
+    """
+    opts = LineariseOptions() if options is None else options
+    if photo.is_float:
+        level = (
+            "none (float_saturation not set)"
+            if opts.float_saturation is None
+            else f">= {opts.float_saturation:g}"
+        )
+        return (
+            f"{photo.bit_depth}-bit float (EXR/HDR, linear): sRGB decoding skipped, pixels "
+            f"passed through; saturation mask only ({level})"
+        )
+    level = f"overexposed at code >= {opts.overexposure_level:g}"
+    if opts.encoding is Encoding.LINEAR:
+        return (
+            f"{photo.bit_depth}-bit, encoding linear: sRGB decoding skipped, code values taken "
+            f"as linear; {level}"
+        )
+    return f"{photo.bit_depth}-bit sRGB: decoded to linear; {level}"
 
 
 # --------------------------------------------------------------------------------------------

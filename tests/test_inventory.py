@@ -2,13 +2,22 @@
 
 import json
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from relight.cameras import pinhole_view, write_colmap_text
 from relight.imageio import ImageError, write_exr, write_mask, write_png
-from relight.inventory import InventoryError, build_inventory, write_inventory
+from relight.inventory import (
+    InventoryError,
+    build_inventory,
+    thumbnail,
+    thumbnail_difference,
+    write_inventory,
+)
+
+from .conftest import SHARED_DATA
 
 # (stem, width, height): distinct sizes so that a mix-up of photos shows
 PHOTOS = [("a", 16, 12), ("b", 20, 10), ("c", 9, 14)]
@@ -210,3 +219,155 @@ class TestWriteInventory:
         assert json.loads(out.read_text()) == inv
         assert out.read_text().endswith("\n")
         assert sorted(p.name for p in out.parent.iterdir()) == ["inventory.json"]
+
+
+def _shaded_sphere(light, size=192, albedo=(0.7, 0.5, 0.3)):
+    """8-bit sRGB image of a Lambertian sphere lit from ``light`` (a synthetic photo)."""
+    from relight.linearise import linear_to_srgb
+
+    y, x = np.mgrid[-1 : 1 : size * 1j, -1 : 1 : size * 1j]
+    inside = x * x + y * y < 1
+    normal = np.stack([x, -y, np.sqrt(np.clip(1 - x * x - y * y, 0, 1))], axis=-1)
+    light = np.asarray(light, dtype=float) / np.linalg.norm(light)
+    shade = np.clip(normal @ light, 0, 1) * inside
+    rgb = 0.05 + 0.9 * shade[..., None] * np.asarray(albedo)
+    return np.rint(255 * linear_to_srgb(rgb.astype(np.float32))).astype(np.uint8)
+
+
+def _reencode(src, dst, quality, scale=1.0):
+    from PIL import Image
+
+    im = Image.open(src).convert("RGB")
+    if scale != 1.0:
+        im = im.resize((round(im.width * scale), round(im.height * scale)), Image.LANCZOS)
+    im.save(dst, "JPEG", quality=quality)
+
+
+class TestDuplicates:
+    """Photos that add no new information: identical bytes, the same view and light."""
+
+    @pytest.fixture
+    def spheres(self, tmp_path):
+        folder = tmp_path / "photos"
+        write_png(folder / "a.png", _shaded_sphere([0.3, 0.4, 1.0]))
+        # same view, a light 20 degrees away: a different photo
+        write_png(folder / "b.png", _shaded_sphere([0.65, 0.4, 0.9]))
+        return folder
+
+    def test_distinct_synthetic_photos_kept(self, spheres):
+        inv = build_inventory(spheres)
+        assert [p["stem"] for p in inv["photos"]] == ["a", "b"] and inv["skipped"] == []
+        assert all(len(p["sha256"]) == 64 for p in inv["photos"])
+
+    def test_byte_identical_copy_skipped(self, spheres, caplog):
+        (spheres / "c.png").write_bytes((spheres / "a.png").read_bytes())
+        with caplog.at_level("WARNING", logger="relight.inventory"):
+            inv = build_inventory(spheres)
+        assert [p["stem"] for p in inv["photos"]] == ["a", "b"]
+        assert inv["skipped"] == [
+            {
+                "path": str(spheres / "c.png"),
+                "reason": "byte-identical to a.png (kept)",
+                "duplicate_of": str(spheres / "a.png"),
+                "difference": 0.0,
+            }
+        ]
+        assert re.search(r"c\.png: byte-identical to a\.png", caplog.text)
+
+    @pytest.mark.parametrize(("quality", "scale"), [(95, 1.0), (40, 1.0), (85, 0.5)])
+    def test_reencoded_copy_skipped(self, spheres, caplog, quality, scale):
+        _reencode(spheres / "b.png", spheres / "b_copy.jpg", quality, scale)
+        with caplog.at_level("WARNING", logger="relight.inventory"):
+            inv = build_inventory(spheres)
+        assert [p["stem"] for p in inv["photos"]] == ["a", "b"]
+        (dup,) = inv["skipped"]
+        assert dup["path"] == str(spheres / "b_copy.jpg")
+        assert dup["duplicate_of"] == str(spheres / "b.png")
+        assert 0 < dup["difference"] < 0.03
+        assert "b_copy.jpg" in caplog.text and "same view and light as b.png" in caplog.text
+
+    def test_threshold_none_keeps_near_duplicates(self, spheres):
+        _reencode(spheres / "b.png", spheres / "b_copy.jpg", 95)
+        inv = build_inventory(spheres, duplicate_threshold=None)
+        assert [p["stem"] for p in inv["photos"]] == ["a", "b", "b_copy"]
+
+    def test_other_exposure_kept(self, spheres):
+        # the same view and light at 0.7x the exposure: kept (the brighter may clip, the
+        # darker not), only a scale of less than the threshold counts as the same photo
+        darker = (_shaded_sphere([0.3, 0.4, 1.0]).astype(float) / 255) ** 2.2 * 0.7
+        write_png(spheres / "c.png", np.rint(255 * darker ** (1 / 2.2)).astype(np.uint8))
+        assert len(build_inventory(spheres)["photos"]) == 3
+
+    def test_bad_threshold(self, spheres):
+        with pytest.raises(ValueError, match="duplicate_threshold=-1 but expected"):
+            build_inventory(spheres, duplicate_threshold=-1)
+
+    def test_inventory_json_lists_the_duplicate(self, spheres, tmp_path):
+        (spheres / "c.png").write_bytes((spheres / "a.png").read_bytes())
+        out = tmp_path / "inventory.json"
+        write_inventory(out, build_inventory(spheres))
+        data = json.loads(out.read_text())
+        assert [s["duplicate_of"] for s in data["skipped"]] == [str(spheres / "a.png")]
+
+
+class TestThumbnail:
+    def test_shape_and_linear_mean(self):
+        from relight.imageio import Photo
+
+        pixels = np.full((30, 120, 3), 0.5, np.float32)
+        photo = Photo(path=Path("t.png"), pixels=pixels, is_float=False, bit_depth=8)
+        thumb = thumbnail(photo, "srgb", side=16)
+        assert thumb.shape == (4, 16, 3) and thumb.dtype == np.float32
+        np.testing.assert_allclose(thumb, 0.21404, atol=1e-4)  # sRGB 0.5 decoded
+        np.testing.assert_allclose(thumbnail(photo, "linear", side=16), 0.5, atol=1e-6)
+
+    def test_float_photo_not_decoded_and_cleaned(self):
+        from relight.imageio import Photo
+
+        pixels = np.full((8, 8, 3), 2.0, np.float32)
+        pixels[0, 0] = np.nan
+        pixels[0, 1] = -1.0
+        photo = Photo(path=Path("t.png"), pixels=pixels, is_float=True, bit_depth=32)
+        thumb = thumbnail(photo, "linear", side=8)
+        assert np.isfinite(thumb).all() and thumb.min() == 0.0 and thumb.max() == 2.0
+
+    def test_bad_arguments(self):
+        from relight.imageio import Photo
+
+        photo = Photo(
+            path=Path("t.png"), pixels=np.zeros((4, 4, 3), np.float32), is_float=False, bit_depth=8
+        )
+        with pytest.raises(ValueError, match="encoding='gamma' but expected"):
+            thumbnail(photo, "gamma")
+        with pytest.raises(ValueError, match="side=0 but expected"):
+            thumbnail(photo, side=0)
+
+    def test_difference_by_hand(self):
+        a = np.ones((2, 2, 3))
+        assert thumbnail_difference(a, a) == 0.0
+        assert thumbnail_difference(a, 1.1 * a) == pytest.approx(0.1 / 1.05)
+        assert thumbnail_difference(a, np.ones((2, 3, 3))) == np.inf
+        assert thumbnail_difference(0 * a, 0 * a) == 0.0
+
+
+@pytest.mark.slow
+@pytest.mark.slow
+@pytest.mark.skipif(not (SHARED_DATA / "liberty" / "images").is_dir(), reason="no Liberty data")
+class TestDuplicatesOnLiberty:
+    """The threshold against real photos: 135 Internet photos of the Statue of Liberty."""
+
+    def test_no_liberty_photo_is_a_duplicate_and_a_reencoded_copy_is(self, tmp_path):
+        import shutil
+
+        src = sorted((SHARED_DATA / "liberty" / "images").iterdir())
+        folder = tmp_path / "photos"
+        folder.mkdir()
+        for f in src:
+            (folder / f.name).symlink_to(f)
+        # a copy of one photo at JPEG quality 40: a user's second download of the same photo
+        _reencode(src[3], folder / "zz_copy.jpg", 40)
+        shutil.copy(src[5], folder / "zz_same_bytes.jpg")
+        inv = build_inventory(folder)
+        assert len(inv["photos"]) == len(src)
+        dups = {Path(s["path"]).name: Path(s["duplicate_of"]).name for s in inv["skipped"]}
+        assert dups == {"zz_copy.jpg": src[3].name, "zz_same_bytes.jpg": src[5].name}

@@ -17,6 +17,7 @@ from relight.linearise import (
     Encoding,
     LinearImage,
     LineariseOptions,
+    decoding_summary,
     invalid_mask,
     linear_to_srgb,
     linearise,
@@ -395,3 +396,41 @@ class TestLinearise:
     def test_result_is_a_dataclass(self) -> None:
         result = linearise(self._integer_photo())
         assert {f.name for f in dataclasses.fields(result)} == {"rgb", "valid", "stats"}
+
+
+class TestLinearInputSkipsDecoding:
+    """A linear scene (EXR/HDR photos) is not sRGB-decoded: the stage only masks."""
+
+    def test_exr_file_round_trip_is_exact_where_unsaturated(self, tmp_path: Path) -> None:
+        from relight.imageio import read_exr
+
+        rng = np.random.default_rng(11)
+        pixels = (rng.random((24, 32, 3)) * 8).astype(np.float32)
+        pixels[3:5, 6:9] = 50.0  # a saturated highlight
+        write_exr(tmp_path / "in.exr", pixels)
+        photo = read_photo(tmp_path / "in.exr")
+        opts = LineariseOptions(encoding=Encoding.LINEAR, float_saturation=40.0, dilate_px=1)
+        result = linearise(photo, None, opts)
+        write_exr(tmp_path / "out.exr", result.rgb)  # what the linearise rule writes
+        out = read_exr(tmp_path / "out.exr")
+        valid = result.valid
+        assert 0 < (~valid).sum() < 40  # the highlight and its 1-px ring only
+        np.testing.assert_array_equal(out[valid], pixels[valid])
+        # an sRGB decoding would have changed every value (none is 0 or 1 here)
+        assert not np.any(srgb_to_linear(pixels[valid] / 8) * 8 == pixels[valid])
+
+    def test_summary_says_decoding_is_skipped(self) -> None:
+        photo = _photo(np.ones((4, 4, 3), np.float32), is_float=True, name="a.exr")
+        text = decoding_summary(photo, LineariseOptions(encoding=Encoding.LINEAR))
+        assert text.startswith("32-bit float") and "sRGB decoding skipped" in text
+        assert "saturation mask only (none" in text
+        opts = LineariseOptions(encoding=Encoding.LINEAR, float_saturation=20.0)
+        assert "(>= 20)" in decoding_summary(photo, opts)
+
+    def test_summary_of_integer_photos(self) -> None:
+        photo = _photo(np.zeros((4, 4, 3), np.float32))
+        assert (
+            decoding_summary(photo) == "8-bit sRGB: decoded to linear; overexposed at code >= 0.98"
+        )
+        linear = decoding_summary(photo, LineariseOptions(encoding=Encoding.LINEAR))
+        assert "sRGB decoding skipped, code values taken as linear" in linear

@@ -253,7 +253,13 @@ def given_run(tiny_run, tmp_path_factory):
     first = next(line for line in images if line and not line.startswith("#"))
     fields = first.split()
     fields[0], fields[-1] = "99", "broken.png"
-    (data / "sparse" / "images.txt").write_text("\n".join([*images, " ".join(fields), ""]) + "\n")
+    # a byte-identical copy of a photo, with its mask and camera: skipped as adding nothing
+    shutil.copy(data / "photos" / "view_003.png", data / "photos" / "view_003_copy.png")
+    shutil.copy(data / "masks" / "view_003.png", data / "masks" / "view_003_copy.png")
+    third = next(line for line in images if line.endswith(" view_003.png")).split()
+    third[0], third[-1] = "98", "view_003_copy.png"
+    lines = [*images, " ".join(fields), "", " ".join(third), ""]
+    (data / "sparse" / "images.txt").write_text("\n".join(lines) + "\n")
     scene = data / "given.yaml"
     scene.write_text(
         yaml.safe_dump(
@@ -262,6 +268,8 @@ def given_run(tiny_run, tmp_path_factory):
                 "masks": "masks",
                 "encoding": "srgb",
                 "geometry": {"source": "given", "mesh": "scan.ply", "cameras": "sparse"},
+                # diffuse only: Lambert, no specular lobe (the samples do not depend on it)
+                "reflectance": {"basis": "phong", "exponents": []},
             }
         )
     )
@@ -282,10 +290,56 @@ class TestGivenGeometryScene:
     def test_unreadable_photo_skipped_with_a_warning(self, given_run):
         _, _, base = given_run
         inventory = json.loads((base / "inventory.json").read_text())
-        assert [s["path"].rsplit("/", 1)[1] for s in inventory["skipped"]] == ["broken.png"]
-        assert "broken.png" in inventory["skipped"][0]["reason"]
+        skipped = {s["path"].rsplit("/", 1)[1]: s for s in inventory["skipped"]}
+        assert sorted(skipped) == ["broken.png", "view_003_copy.png"]
+        assert "broken.png" in skipped["broken.png"]["reason"]
         assert len(inventory["photos"]) == 12
         assert "broken.png" in (base / "logs" / "inventory.log").read_text()
+
+    def test_duplicate_photo_skipped_and_not_fanned_out(self, given_run):
+        _, _, base = given_run
+        inventory = json.loads((base / "inventory.json").read_text())
+        (dup,) = [s for s in inventory["skipped"] if "duplicate_of" in s]
+        assert dup["path"].endswith("view_003_copy.png")
+        assert dup["duplicate_of"].endswith("view_003.png") and dup["difference"] == 0.0
+        log = (base / "logs" / "inventory.log").read_text()
+        assert "WARNING" in log and "view_003_copy.png: byte-identical to view_003.png" in log
+        assert not list((base / "images").glob("view_003_copy*"))
+        assert not (base / "samples" / "per_photo" / "view_003_copy.npz").exists()
+
+    def test_given_geometry_plans_no_reconstruction(self, given_run):
+        data, _, base = given_run
+        log = (base / "logs" / "inventory.log").read_text()
+        assert "SfM, MVS and mesh reconstruction skipped" in log
+        proc = run_snakemake(base.parents[1], "-n", "--config", f"scene={data / 'given.yaml'}")
+        jobs = planned_jobs(proc)
+        assert jobs["visibility"] == 1 and jobs["relight"] == 1  # the back half is planned
+        assert not {"sfm", "mvs", "mesh", "geometry_given"} & set(jobs)
+
+    def test_diffuse_scene_with_auto_resolution(self, given_run, tmp_path):
+        """Lambert only, visibility.resolution auto: a 16 x 16 map and one-lobe transport."""
+        from relight.model import RelightModel
+        from relight.transport import Transport
+
+        data, _, base = given_run
+        extra = tiny_config({"visibility": {"resolution": "auto"}}, tmp_path / "auto.yaml")
+        run_snakemake(
+            base.parents[1],
+            "results/given/relight/model.npz",
+            "--configfile",
+            str(extra),
+            "--config",
+            f"scene={data / 'given.yaml'}",
+        )
+        summary = json.loads((base / "visibility" / "visibility.json").read_text())
+        assert (summary["resolution"], summary["requested"]) == (16, "auto")
+        assert "no specular lobe" in (base / "logs" / "visibility.log").read_text()
+        assert Visibility.load(base / "visibility" / "visibility.npz").resolution == 16
+        transport = Transport.load(base / "transport" / "transport.npz")
+        assert (transport.resolution, transport.n_lobes) == (16, 1)
+        model = RelightModel.load(base / "relight" / "model.npz")
+        assert model.light.shape[1:] == (16, 16, 3) and model.basis.names == ("lambert",)
+        assert np.all(np.isfinite(model.weights)) and model.observed.mean() > 0.8
 
     def test_same_samples_as_the_synthetic_path(self, given_run, tiny_run):
         _, _, base = given_run

@@ -118,7 +118,8 @@ def inventory_params(wildcards):
     base = synthetic_dir(wildcards)
     if scene.is_synthetic:
         return {"photos": f"{base}/photos", "masks": f"{base}/masks",
-                "cameras": f"{base}/sparse", "encoding": scene.encoding}
+                "cameras": f"{base}/sparse", "encoding": scene.encoding,
+                "geometry": "synthetic"}
     geometry = scene.data["geometry"]
     cameras = scene.resolve(geometry.get("cameras")) if geometry["source"] == "given" else None
     return {
@@ -126,6 +127,7 @@ def inventory_params(wildcards):
         "masks": str(scene.resolve(scene.data.get("masks"))) if scene.data.get("masks") else None,
         "cameras": str(cameras) if cameras else None,
         "encoding": scene.encoding,
+        "geometry": geometry["source"],
     }
 
 
@@ -248,6 +250,34 @@ def per_photo_rerender_metrics(wildcards):
 
 def scene_reflectance(wildcards):
     return dict(get_scene(wildcards.scene).data["reflectance"])
+
+
+_RESOLUTION_CACHE = {}
+
+
+def visibility_choice(wildcards):
+    """The map resolution of a scene (relight.mapres): visibility.resolution, or for 'auto'
+    the one the sharpest lobe of the scene's basis needs; a dict, logged by the visibility job."""
+    from relight.mapres import AUTO, resolve_resolution
+    from relight.model import basis_from_config
+
+    requested = config["visibility"]["resolution"]
+    key = (wildcards.scene, requested)
+    if key not in _RESOLUTION_CACHE:
+        scene = get_scene(wildcards.scene)
+        try:
+            basis = None
+            if requested == AUTO:
+                basis = basis_from_config(dict(scene.data["reflectance"]), scene.path.parent)
+            _RESOLUTION_CACHE[key] = resolve_resolution(requested, basis).as_dict()
+        except ValueError as err:
+            raise WorkflowError(f"scene {scene.path}: {err}") from None
+    return _RESOLUTION_CACHE[key]
+
+
+def visibility_options(wildcards):
+    """config['visibility'] with the resolution resolved (an int, whatever was asked)."""
+    return {**config["visibility"], "resolution": visibility_choice(wildcards)["resolution"]}
 
 
 # ---- the report -------------------------------------------------------------------------

@@ -54,9 +54,13 @@ properties:
     default: {}
     properties:
       resolution:
-        type: integer
-        enum: [8, 16, 32, 64, 128]
-        description: Side n of the n x n octahedral map.
+        type: [integer, string]
+        enum: [auto, 8, 16, 32, 64, 128]
+        description: >
+          Side n of the n x n octahedral map, or auto: the smallest of 16, 32, 64 whose texels
+          are no wider than the sharpest lobe of the scene's basis (relight.mapres; Lambert
+          only: 16, Phong N = 50: 32, N = 200 or sharper: 64). Every later stage reads n from
+          visibility/visibility.npz; visibility/visibility.json records the choice.
         default: 32
       supersample:
         type: integer

@@ -1,10 +1,11 @@
 """List the usable photos of a scene (checkpoint inventory)."""
 
-from relight.inventory import build_inventory, write_inventory
+from relight.inventory import build_inventory, geometry_note, write_inventory
 from relight.logs import configure
 
-configure(snakemake.log[0])
+log = configure(snakemake.log[0])
 src = snakemake.params.sources
+log.info("%s", geometry_note(src["geometry"], src["cameras"]))
 result = build_inventory(
     src["photos"],
     masks_dir=src["masks"],
