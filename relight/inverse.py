@@ -450,6 +450,16 @@ def invert(
         t if len(sub) == t.n_samples else t.subset(sub)
         for t, sub in zip(per_photo_all, subsets, strict=True)
     ]
+    n_rows = np.array([len(sub) for sub in subsets])
+    n_avail = np.array([int(np.count_nonzero(kappa[sl] > 0)) for sl in ranges])
+    if np.any(n_rows < n_avail):
+        log.info(
+            "inverse: the lighting step reads %d of %d samples (at most %g per unknown of a "
+            "map, lighting_rows_per_texel); the material step reads all",
+            int(n_rows.sum()),
+            int(n_avail.sum()),
+            opts.lighting_rows_per_texel,
+        )
     # The basis BRDFs in use (options.drop_lobe_share) and the rows of just those.
     active = np.arange(n_b)
     below = np.zeros(n_b, dtype=np.intp)

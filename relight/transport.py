@@ -414,9 +414,8 @@ def transport_for_samples(
             f"{samples_path} / {visibility_path} do not match the mesh {mesh_path} "
             f"({mesh.n_vertices} vertices, visibility of {vis.data.shape[0]})"
         )
-    opts = replace(options, resolution=vis.resolution)
-    if opts.keep > vis.resolution**2:
-        opts = replace(opts, keep=vis.resolution**2)
+    # K is capped at n^2 together with the resolution (the options refuse K > n^2).
+    opts = replace(options, resolution=vis.resolution, keep=min(options.keep, vis.resolution**2))
     views = samples["view_world"][index].astype(np.float64)
     table = None
     if opts.method is Method.ROTATION:

@@ -326,6 +326,14 @@ class TestInvert:
         ok = invert(problem["transport"], s, InverseOptions(n_materials=2, max_iterations=2))
         assert ok.gauge["unmet_channels"] == []
 
+    def test_the_lighting_subsample_is_logged(self, problem, caplog):
+        """1 row per unknown: 64 of each photo's 180 samples reach the lighting step."""
+        opts = InverseOptions(n_materials=2, max_iterations=1, lighting_rows_per_texel=1)
+        with caplog.at_level("INFO", logger="relight.inverse"):
+            res = invert(problem["transport"], problem["samples"], opts)
+        assert list(res.photo_rows) == [64] * 8
+        assert "the lighting step reads 512 of 1440 samples" in caplog.text
+
     def test_threads_do_not_change_the_result(self, problem):
         """Lighting solves on 1 and on 3 threads give the same fit, bit for bit."""
         results = [
