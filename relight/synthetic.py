@@ -97,6 +97,10 @@ class SyntheticOptions:
     envmaps : list of str
         Light probes (lat-long .hdr/.exr); photo k uses probe k mod len, rotated about +Z by a
         random azimuth. Empty: a procedural sky with a sun in a random direction per photo.
+    same_light : bool
+        Every training photo under one and the same light (the first probe at one random
+        azimuth, or one sky with one sun) instead of a light per photo. The held-out photos
+        keep their own lights, so the evaluation still relights under other lights.
     envmap_height : int
         Height of the lat-long maps rendered and written as truth (width = 2 x height).
     format : str
@@ -131,6 +135,7 @@ class SyntheticOptions:
     spp: int = 64
     max_depth: int = 2
     envmaps: list[str] = field(default_factory=list)
+    same_light: bool = False
     envmap_height: int = 128
     format: str = "png"
     clip_fraction: float = 0.01
@@ -179,6 +184,8 @@ class SyntheticOptions:
                 raise ValueError(f"materials[{k}] has a colour outside [0, 1] or a negative lobe")
         if not 0 <= self.texture_contrast < 1:
             raise ValueError(f"{self.texture_contrast=} but expected in [0, 1)")
+        if not isinstance(self.same_light, bool):
+            raise ValueError(f"{self.same_light=} but expected a bool")
 
     @property
     def photo_suffix(self) -> str:
@@ -364,10 +371,21 @@ def _rotate_envmap_z(env: np.ndarray, azimuth: float, height: int) -> np.ndarray
 
 
 def _envmaps(
-    options: SyntheticOptions, base: Path, rng: np.random.Generator, count: int | None = None
+    options: SyntheticOptions,
+    base: Path,
+    rng: np.random.Generator,
+    count: int | None = None,
+    *,
+    same: bool = False,
 ) -> list[tuple[np.ndarray, dict[str, Any]]]:
-    """``count`` lights (default one per training photo): rotated probes or skies with a sun."""
+    """``count`` lights (default one per training photo): rotated probes or skies with a sun.
+
+    ``same``: one light drawn once (the first probe, or one sky) and repeated ``count`` times.
+    """
     count = options.n_photos if count is None else count
+    if same and count > 0:
+        (one,) = _envmaps(options, base, rng, count=1)
+        return [one] * count
     probes = []
     for entry in options.envmaps:
         path = Path(entry) if Path(entry).is_absolute() else base / entry
@@ -908,7 +926,7 @@ def generate_scene(
     mesh = make_mesh(vertices, raw_f, source="synthetic mesh")
     material, albedo, lobe_weights = _materials(mesh.vertices, options, rng)
     views = _cameras(options, rng)
-    lights = _envmaps(options, base, rng)
+    lights = _envmaps(options, base, rng, same=options.same_light)
     test_rng = np.random.default_rng((options.seed, 1))
     test_views = _cameras(options, test_rng, options.test_photo_names(), phase=0.5)
     test_lights = _envmaps(options, base, test_rng, count=options.n_test_photos)

@@ -376,3 +376,51 @@ class TestCorruption:
             SyntheticOptions(noise=-0.1)
         with pytest.raises(ValueError, match="outlier_fraction"):
             SyntheticOptions(outlier_fraction=1.0)
+
+
+class TestSameLight:
+    """``same_light``: every training photo under one light, the held-out photos under others."""
+
+    @staticmethod
+    def _options(same_light):
+        return SyntheticOptions(
+            subdivisions=2,
+            n_photos=3,
+            n_test_photos=2,
+            width=32,
+            height=32,
+            spp=2,
+            envmap_height=16,
+            format="exr",
+            same_light=same_light,
+            seed=3,
+        )
+
+    def test_one_light_for_every_training_photo(self, tmp_path):
+        from relight.imageio import read_exr
+
+        manifest = generate_scene(self._options(True), tmp_path)
+        suns = [p["sun_direction"] for p in manifest["photos"]]
+        assert suns[0] == suns[1] == suns[2]
+        # the written maps carry each photo's exposure: equal once it is divided out
+        maps = [read_exr(tmp_path / p["envmap"]) / p["exposure"] for p in manifest["photos"]]
+        np.testing.assert_allclose(maps[1], maps[0], rtol=1e-5)
+        np.testing.assert_allclose(maps[2], maps[0], rtol=1e-5)
+        test_suns = [p["sun_direction"] for p in manifest["test_photos"]]
+        assert test_suns[0] != suns[0] and test_suns[1] != test_suns[0]
+
+    def test_default_is_a_light_per_photo(self, tmp_path):
+        manifest = generate_scene(self._options(False), tmp_path)
+        suns = [tuple(p["sun_direction"]) for p in manifest["photos"]]
+        assert len(set(suns)) == 3
+
+    def test_held_out_set_does_not_depend_on_it(self, tmp_path):
+        same = generate_scene(self._options(True), tmp_path / "same")
+        per_photo = generate_scene(self._options(False), tmp_path / "per_photo")
+        assert [p["sun_direction"] for p in same["test_photos"]] == [
+            p["sun_direction"] for p in per_photo["test_photos"]
+        ]
+
+    def test_checked(self):
+        with pytest.raises(ValueError, match="same_light"):
+            SyntheticOptions(same_light="yes")

@@ -154,6 +154,12 @@ properties:
         items: {type: string}
         description: Light probes (lat-long .hdr/.exr), photo k under probe k mod len rotated about +Z; empty = a sky with a sun per photo.
         default: []
+      same_light:
+        type: boolean
+        description: >
+          Every training photo under one and the same light (the first probe at one azimuth, or
+          one sky); the held-out photos keep lights of their own.
+        default: false
       envmap_height:
         type: integer
         minimum: 8
