@@ -19,8 +19,10 @@ linearise:
 
 visibility:
   # Octahedral map side (n x n directions per vertex), or auto: from the sharpest lobe of the
-  # scene's basis (Lambert only 16, Phong N = 50 32, N >= 200 64; relight/mapres.py).
-  resolution: 32
+  # scene's basis (Lambert only 16, Phong N = 50 32, N >= 200 64; relight/mapres.py), at most
+  # max_resolution. A diffuse scene thus gets 16; the Phong 50 + 500 default basis 32.
+  resolution: auto
+  max_resolution: 32
   # Rays per texel side (1: one bit per texel; more: visible fraction).
   supersample: 1
   # Ray-origin offset along the normal, fraction of the bounding-box diagonal.

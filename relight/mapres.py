@@ -7,7 +7,10 @@ finer, so the map needs texels no wider than the sharpest lobe of the basis:
 
     n = the smallest power of two >= MIN_RESOLUTION with sqrt(4 pi) / n <= sigma_min,
 
-capped at MAX_RESOLUTION. A Lambert-only basis has no lobe and gets MIN_RESOLUTION.
+capped at ``max_resolution`` (``visibility.max_resolution``, 32 in the workflow's defaults, at
+most MAX_RESOLUTION). A Lambert-only basis has no lobe and gets MIN_RESOLUTION. The default cap
+of 32 keeps the demo's Phong 50 + 500 basis at n = 32 (Phong 500 there: 39.5 dB against 50.0 at
+64, for 4.7 x the visibility and 7.6 x the transport time) and gives a diffuse scene 16.
 
 The rule was checked against Mitsuba 3 (the forward model's PSNR-H at the 3 003 visible
 vertices of the procedural test object under the Uffizi probe, noise of the 4 096-path
@@ -90,8 +93,18 @@ class ResolutionChoice:
         }
 
 
-def resolution_for_sigma(sigma: float | None) -> int:
-    """The smallest power-of-two n in [MIN_RESOLUTION, MAX_RESOLUTION] whose texels
+def _check_cap(max_resolution: object) -> int:
+    if (
+        isinstance(max_resolution, bool)
+        or not isinstance(max_resolution, int)
+        or max_resolution not in (16, 32, 64)
+    ):
+        raise ValueError(f"visibility.max_resolution={max_resolution!r} but expected 16, 32 or 64")
+    return max_resolution
+
+
+def resolution_for_sigma(sigma: float | None, max_resolution: int = MAX_RESOLUTION) -> int:
+    """The smallest power-of-two n in [MIN_RESOLUTION, max_resolution] whose texels
     (``sqrt(4 pi) / n`` radians) are no wider than ``sigma``.
 
     Parameters
@@ -99,6 +112,8 @@ def resolution_for_sigma(sigma: float | None) -> int:
     sigma : float or None
         Angular standard deviation of the sharpest lobe, radians, > 0; None (no lobe):
         MIN_RESOLUTION.
+    max_resolution : int, default MAX_RESOLUTION
+        The largest n returned: 16, 32 or 64.
 
     Returns
     -------
@@ -107,8 +122,10 @@ def resolution_for_sigma(sigma: float | None) -> int:
     Raises
     ------
     ValueError
-        If ``sigma`` is not a positive finite number or None.
+        If ``sigma`` is not a positive finite number or None, or ``max_resolution`` is not
+        16, 32 or 64.
     """
+    cap = _check_cap(max_resolution)
     if sigma is None:
         return MIN_RESOLUTION
     if (
@@ -119,12 +136,14 @@ def resolution_for_sigma(sigma: float | None) -> int:
     ):
         raise ValueError(f"{sigma=} but expected a positive finite angle in radians or None")
     n = MIN_RESOLUTION
-    while n < MAX_RESOLUTION and math.sqrt(4 * math.pi) / n > sigma:
+    while n < cap and math.sqrt(4 * math.pi) / n > sigma:
         n *= 2
     return n
 
 
-def resolve_resolution(requested: object, basis: BRDFBasis | None = None) -> ResolutionChoice:
+def resolve_resolution(
+    requested: object, basis: BRDFBasis | None = None, *, max_resolution: int = MAX_RESOLUTION
+) -> ResolutionChoice:
     """The map resolution for ``visibility.resolution``: an int as given, or ``"auto"``.
 
     Parameters
@@ -134,6 +153,9 @@ def resolve_resolution(requested: object, basis: BRDFBasis | None = None) -> Res
     basis : BRDFBasis, optional
         The scene's basis BRDFs (:func:`relight.model.basis_from_config`); required with
         ``"auto"``.
+    max_resolution : int, default MAX_RESOLUTION
+        The largest n ``"auto"`` picks (``visibility.max_resolution``; the workflow's default
+        is 32): 16, 32 or 64.
 
     Returns
     -------
@@ -158,6 +180,7 @@ def resolve_resolution(requested: object, basis: BRDFBasis | None = None) -> Res
         raise ValueError(
             f"visibility.resolution={requested!r} but expected 'auto' or a power of two >= 2"
         )
+    cap = _check_cap(max_resolution)
     if not isinstance(basis, BRDFBasis):
         raise ValueError("visibility.resolution 'auto' needs the scene's basis BRDFs")
     widths = [
@@ -178,8 +201,8 @@ def resolve_resolution(requested: object, basis: BRDFBasis | None = None) -> Res
             ),
         )
     sigma, name = min(widths)
-    n = resolution_for_sigma(sigma)
-    capped = " (the largest auto picks)" if math.sqrt(4 * math.pi) / n > sigma else ""
+    n = resolution_for_sigma(sigma, cap)
+    capped = f" (visibility.max_resolution {cap})" if math.sqrt(4 * math.pi) / n > sigma else ""
     return ResolutionChoice(
         resolution=n,
         requested=AUTO,

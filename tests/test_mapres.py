@@ -106,3 +106,22 @@ class TestResolveResolution:
 
         d = resolve_resolution(AUTO, _phong(50)).as_dict()
         assert json.loads(json.dumps(d)) == d and d["resolution"] == 32
+
+
+class TestResolutionCap:
+    """``visibility.max_resolution``: the largest n that ``auto`` picks (workflow default 32)."""
+
+    def test_the_default_basis_stays_at_32_and_a_diffuse_one_gets_16(self):
+        capped = resolve_resolution(AUTO, _phong(50, 500), max_resolution=32)
+        assert capped.resolution == 32 and "visibility.max_resolution 32" in capped.reason
+        assert resolve_resolution(AUTO, _phong(), max_resolution=32).resolution == 16
+        assert resolve_resolution(AUTO, _phong(10), max_resolution=32).resolution == 16
+        assert resolve_resolution(AUTO, _phong(50, 500), max_resolution=64).resolution == 64
+
+    def test_an_integer_ignores_the_cap(self):
+        assert resolve_resolution(64, max_resolution=16).resolution == 64
+
+    @pytest.mark.parametrize("cap", [8, 48, 128, True, "32"])
+    def test_bad_cap(self, cap):
+        with pytest.raises(ValueError, match=r"max_resolution=.* but expected 16, 32 or 64"):
+            resolve_resolution(AUTO, _phong(50), max_resolution=cap)

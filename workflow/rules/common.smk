@@ -262,14 +262,17 @@ def visibility_choice(wildcards):
     from relight.model import basis_from_config
 
     requested = config["visibility"]["resolution"]
-    key = (wildcards.scene, requested)
+    key = (wildcards.scene, requested, config["visibility"].get("max_resolution", 32))
     if key not in _RESOLUTION_CACHE:
         scene = get_scene(wildcards.scene)
         try:
             basis = None
             if requested == AUTO:
                 basis = basis_from_config(dict(scene.data["reflectance"]), scene.path.parent)
-            _RESOLUTION_CACHE[key] = resolve_resolution(requested, basis).as_dict()
+            cap = config["visibility"].get("max_resolution", 32)
+            _RESOLUTION_CACHE[key] = resolve_resolution(
+                requested, basis, max_resolution=cap
+            ).as_dict()
         except ValueError as err:
             raise WorkflowError(f"scene {scene.path}: {err}") from None
     return _RESOLUTION_CACHE[key]
@@ -277,7 +280,8 @@ def visibility_choice(wildcards):
 
 def visibility_options(wildcards):
     """config['visibility'] with the resolution resolved (an int, whatever was asked)."""
-    return {**config["visibility"], "resolution": visibility_choice(wildcards)["resolution"]}
+    options = {k: v for k, v in config["visibility"].items() if k != "max_resolution"}
+    return {**options, "resolution": visibility_choice(wildcards)["resolution"]}
 
 
 # ---- the report -------------------------------------------------------------------------

@@ -57,10 +57,19 @@ properties:
         type: [integer, string]
         enum: [auto, 8, 16, 32, 64, 128]
         description: >
-          Side n of the n x n octahedral map, or auto: the smallest of 16, 32, 64 whose texels
-          are no wider than the sharpest lobe of the scene's basis (relight.mapres; Lambert
-          only: 16, Phong N = 50: 32, N = 200 or sharper: 64). Every later stage reads n from
-          visibility/visibility.npz; visibility/visibility.json records the choice.
+          Side n of the n x n octahedral map, or auto: the smallest of 16, 32, 64 (at most
+          max_resolution) whose texels are no wider than the sharpest lobe of the scene's
+          basis (relight.mapres; Lambert only: 16, Phong N = 50: 32, N = 200 or sharper: 64).
+          Every later stage reads n from visibility/visibility.npz; visibility/visibility.json
+          records the choice.
+        default: auto
+      max_resolution:
+        type: integer
+        enum: [16, 32, 64]
+        description: >
+          The largest n that auto picks. 64 costs 4.7x the visibility and 7.6x the transport
+          of 32, for forward-model accuracy the fit cannot use (docs/benchmarks.md, "Map
+          resolution per material").
         default: 32
       supersample:
         type: integer
