@@ -652,7 +652,7 @@ class TestSolveLighting:
         assert len(r.iterations) == 4 and all(k >= 1 for k in r.iterations)
         assert r.weights.shape == (y.size,) and np.all(r.weights > 0)
         assert np.all(r.light >= 0)
-        assert set(r.seconds) == {"gram", "solve", "residual", "condition"}
+        assert set(r.seconds) == {"gram", "solve", "residual", "condition", "select"}
         # lambda is relative to the data Gram of the last pass (whose weights are not returned)
         none = solve_lighting(rows, y, kappa, n, LightingOptions(irls="none"))
         _, _, stats = gram(rows, y)
