@@ -6,6 +6,7 @@ cameras) with :data:`tests.badinputs.FAST_CONFIG`, so that a whole run is a few 
 
 from __future__ import annotations
 
+import base64
 import hashlib
 import json
 import os
@@ -256,9 +257,27 @@ class TestKillAndResume:
         assert sorted(ours) == sorted(ref)  # nothing missing, nothing left over
         stray = [p for p in base.rglob("*") if ".tmp" in p.name]
         assert stray == [], stray
-        assert not any((workdir / ".snakemake" / "incomplete").glob("*"))
         for name, path in ref.items():
             _assert_same_file(ours[name], path)
+        # Snakemake's incomplete markers: none, except (rarely, on a loaded machine) one left by
+        # a kill in the instant between a short job writing its output and Snakemake clearing
+        # the marker (seen once, for samples.npz). Its output is then the clean run's bit for
+        # bit (checked above), and a rerun with --rerun-incomplete redoes the job and clears it.
+        markers = list((workdir / ".snakemake" / "incomplete").glob("*"))
+        if markers:
+            names = [base64.b64decode(m.name).decode() for m in markers]
+            assert all((workdir / n).is_file() for n in names), names
+            shutil.rmtree(workdir / ".snakemake" / "locks", ignore_errors=True)
+            rerun = subprocess.run(
+                _command(workdir, clean.args, "--rerun-incomplete"),
+                capture_output=True,
+                text=True,
+                env=_env(),
+            )
+            assert rerun.returncode == 0, rerun.stdout[-3000:] + rerun.stderr[-3000:]
+            assert not any((workdir / ".snakemake" / "incomplete").glob("*")), names
+            for name, path in ref.items():
+                _assert_same_file(ours[name], path)
         assert _digest(*clean.inputs) == clean.before
 
 
