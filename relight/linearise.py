@@ -12,10 +12,12 @@ spread clipping around a highlight) and holds a finite, non-negative value in ev
 from __future__ import annotations
 
 import enum
+import functools
 import math
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import cv2
 import numpy as np
@@ -23,10 +25,19 @@ import numpy.typing as npt
 
 from relight.imageio import Photo
 
-with warnings.catch_warnings():
-    # colour-science announces at import that its plotting needs matplotlib; we plot nothing.
-    warnings.filterwarnings("ignore", message='"Matplotlib" related API features')
-    import colour
+
+@functools.cache
+def _colour() -> Any:
+    """colour-science, imported on first use: ``import colour`` takes about 1.1 s (it loads
+    its plotting package too), most of a per-photo job's start-up, and linear photos (EXR/HDR)
+    never need it."""
+    with warnings.catch_warnings():
+        # colour-science announces at import that its plotting needs matplotlib; we plot nothing.
+        warnings.filterwarnings("ignore", message='"Matplotlib" related API features')
+        import colour
+
+    return colour
+
 
 __all__ = [
     "Encoding",
@@ -154,7 +165,7 @@ def srgb_to_linear(x: npt.ArrayLike) -> npt.NDArray[np.float32]:
     IEC 61966-2-1:1999, Multimedia systems and equipment - Colour measurement and management -
     Part 2-1: Default RGB colour space - sRGB.
     """
-    return _apply_cctf(x, colour.cctf_decoding, "srgb_to_linear")
+    return _apply_cctf(x, _colour().cctf_decoding, "srgb_to_linear")
 
 
 def linear_to_srgb(x: npt.ArrayLike) -> npt.NDArray[np.float32]:
@@ -182,7 +193,7 @@ def linear_to_srgb(x: npt.ArrayLike) -> npt.NDArray[np.float32]:
     .. math:: V = 12.92 L \\quad (L \\le 0.0031308), \\qquad
               V = 1.055 L^{1/2.4} - 0.055 \\quad \\text{otherwise.}
     """
-    return _apply_cctf(x, colour.cctf_encoding, "linear_to_srgb")
+    return _apply_cctf(x, _colour().cctf_encoding, "linear_to_srgb")
 
 
 def overexposure_mask(

@@ -434,3 +434,26 @@ class TestLinearInputSkipsDecoding:
         )
         linear = decoding_summary(photo, LineariseOptions(encoding=Encoding.LINEAR))
         assert "sRGB decoding skipped, code values taken as linear" in linear
+
+
+class TestLazyColourImport:
+    def test_linear_photos_never_import_colour_science(self):
+        """colour-science (about 1.1 s to import) is loaded only to decode sRGB photos."""
+        import subprocess
+        import sys
+
+        code = (
+            "import sys, numpy as np\n"
+            "from relight.imageio import Photo\n"
+            "from relight.linearise import linearise, srgb_to_linear\n"
+            "px = np.full((8, 8, 3), 0.5, np.float32)\n"
+            "from relight.linearise import LineariseOptions\n"
+            "opts = LineariseOptions(encoding='linear')\n"
+            "linearise(Photo(pixels=px, is_float=True, bit_depth=32, path='x.exr'), options=opts)\n"
+            "print('colour' in sys.modules)\n"
+            "srgb_to_linear(np.array([0.5], np.float32))\n"
+            "print('colour' in sys.modules)\n"
+        )
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+        assert out.returncode == 0, out.stderr
+        assert out.stdout.split() == ["False", "True"]
