@@ -369,7 +369,7 @@ def run_adam(
     import drjit as dr
     import mitsuba as mi
 
-    from relight.synthetic import mitsuba_envmap_to_world, mitsuba_scene
+    from relight.synthetic import mitsuba_envmap_to_world, mitsuba_mesh, mitsuba_scene
 
     mesh = data.mesh
     n = mesh.n_vertices
@@ -387,16 +387,10 @@ def run_adam(
             spp=options.spp,
         )
         sensors.append(probe.sensors()[0])
-    props = mi.Properties()
-    props["bsdf"] = mi.load_dict(
-        {"type": "diffuse", "reflectance": {"type": "mesh_attribute", "name": "vertex_color"}}
+    shape = mitsuba_mesh(
+        mesh,
+        {"type": "diffuse", "reflectance": {"type": "mesh_attribute", "name": "vertex_color"}},
     )
-    shape = mi.Mesh("object", n, len(mesh.faces), props, has_vertex_normals=True)
-    shape_params = mi.traverse(shape)
-    shape_params["vertex_positions"] = mi.Float(mesh.vertices.astype(np.float32).ravel())
-    shape_params["vertex_normals"] = mi.Float(mesh.normals.astype(np.float32).ravel())
-    shape_params["faces"] = mi.UInt32(mesh.faces.astype(np.uint32).ravel())
-    shape_params.update()
     shape.add_attribute("vertex_color", 3, [0.5] * (3 * n))
     scene_dict: dict[str, Any] = {
         "type": "scene",

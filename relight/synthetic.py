@@ -37,6 +37,7 @@ __all__ = [
     "footprint_radiance",
     "generate_scene",
     "mitsuba_envmap_bitmap",
+    "mitsuba_mesh",
     "mitsuba_scene",
     "procedural_mesh",
     "sky_envmap",
@@ -579,6 +580,32 @@ def mitsuba_envmap_bitmap(envmap: np.ndarray, upsample: int = 4) -> np.ndarray:
     return np.asarray(sphere.latlong_bilinear(envmap, dirs), dtype=np.float32)
 
 
+def mitsuba_mesh(mesh: Mesh, bsdf: dict[str, Any]) -> Any:
+    """A Mitsuba mesh named ``object`` with the mesh's vertices, normals and faces.
+
+    Parameters
+    ----------
+    mesh : Mesh
+    bsdf : dict
+        The BSDF, as a ``mi.load_dict`` dictionary.
+
+    Returns
+    -------
+    mitsuba.Mesh
+        Per-vertex attributes are the caller's to add (``add_attribute``).
+    """
+    mi = _mitsuba()
+    props = mi.Properties()
+    props["bsdf"] = mi.load_dict(bsdf)
+    shape = mi.Mesh("object", mesh.n_vertices, len(mesh.faces), props, has_vertex_normals=True)
+    params = mi.traverse(shape)
+    params["vertex_positions"] = mi.Float(mesh.vertices.astype(np.float32).ravel())
+    params["vertex_normals"] = mi.Float(mesh.normals.astype(np.float32).ravel())
+    params["faces"] = mi.UInt32(mesh.faces.astype(np.uint32).ravel())
+    params.update()
+    return shape
+
+
 def mitsuba_scene(
     mesh: Mesh,
     albedo: np.ndarray,
@@ -612,16 +639,10 @@ def mitsuba_scene(
         raise ValueError(f"{lobe_weights.shape=} but expected ({n}, {len(lobe_exponents)})")
     if envmap.ndim != 3 or envmap.shape[1] != 2 * envmap.shape[0] or envmap.shape[2] != 3:
         raise ValueError(f"{envmap.shape=} but expected (h, 2h, 3)")
-    props = mi.Properties()
-    props["bsdf"] = mi.load_dict(
-        {"type": BSDF_NAME, "exponents": ",".join(repr(float(e)) for e in lobe_exponents)}
+    shape = mitsuba_mesh(
+        mesh,
+        {"type": BSDF_NAME, "exponents": ",".join(repr(float(e)) for e in lobe_exponents)},
     )
-    shape = mi.Mesh("object", n, len(mesh.faces), props, has_vertex_normals=True)
-    params = mi.traverse(shape)
-    params["vertex_positions"] = mi.Float(mesh.vertices.astype(np.float32).ravel())
-    params["vertex_normals"] = mi.Float(mesh.normals.astype(np.float32).ravel())
-    params["faces"] = mi.UInt32(mesh.faces.astype(np.uint32).ravel())
-    params.update()
     shape.add_attribute("vertex_albedo", 3, mi.Float(albedo.astype(np.float32).ravel()))
     for b in range(len(lobe_exponents)):
         shape.add_attribute(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -251,14 +252,7 @@ class TestInvert:
         for i, sl in enumerate(photo_ranges(s.photo, s.n_photos)):
             hat = haar2d(problem["lights"][i].transpose(2, 0, 1)).transpose(1, 2, 0)
             rgb[sl] = t.subset(sl).radiance(hat, w_true[s.vertex[sl]])
-        diffuse = SampleSet(
-            vertex=s.vertex,
-            photo=s.photo,
-            rgb=rgb,
-            confidence=s.confidence,
-            n_vertices=s.n_vertices,
-            n_photos=s.n_photos,
-        )
+        diffuse = dataclasses.replace(s, rgb=rgb)
         fits = [
             invert(
                 t,
@@ -292,14 +286,7 @@ class TestInvert:
 
     def test_black_samples_are_refused(self, problem):
         s: SampleSet = problem["samples"]
-        black = SampleSet(
-            vertex=s.vertex,
-            photo=s.photo,
-            rgb=np.zeros_like(s.rgb),
-            confidence=s.confidence,
-            n_vertices=s.n_vertices,
-            n_photos=s.n_photos,
-        )
+        black = dataclasses.replace(s, rgb=np.zeros_like(s.rgb))
         with pytest.raises(ValueError, match="every sample of positive confidence is 0"):
             invert(problem["transport"], black, InverseOptions(n_materials=2))
 
@@ -308,14 +295,7 @@ class TestInvert:
         s: SampleSet = problem["samples"]
         rgb = s.rgb.copy()
         rgb[:, 2] = 0.0
-        no_blue = SampleSet(
-            vertex=s.vertex,
-            photo=s.photo,
-            rgb=rgb,
-            confidence=s.confidence,
-            n_vertices=s.n_vertices,
-            n_photos=s.n_photos,
-        )
+        no_blue = dataclasses.replace(s, rgb=rgb)
         with caplog.at_level("WARNING", logger="relight.inverse"):
             res = invert(
                 problem["transport"], no_blue, InverseOptions(n_materials=2, max_iterations=2)
