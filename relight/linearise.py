@@ -188,12 +188,24 @@ def linear_to_srgb(x: npt.ArrayLike) -> npt.NDArray[np.float32]:
 
     Notes
     -----
-    As ``colour.cctf_encoding(x, function="sRGB")``:
+    As ``colour.cctf_encoding(x, function="sRGB")`` (the tests hold the two to 1e-7), but in
+    NumPy: encoding serves only outputs for display (figures, PLY colours, the sRGB error
+    measures), and importing colour-science for it cost every relight and re-render job
+    about 1.2 s; decoding photos, the linearisation itself, stays with colour-science.
 
     .. math:: V = 12.92 L \\quad (L \\le 0.0031308), \\qquad
               V = 1.055 L^{1/2.4} - 0.055 \\quad \\text{otherwise.}
     """
-    return _apply_cctf(x, _colour().cctf_encoding, "linear_to_srgb")
+    return _apply_cctf(x, _encode_srgb, "linear_to_srgb")
+
+
+def _encode_srgb(v: npt.NDArray[np.floating], function: str) -> npt.NDArray[np.float64]:
+    """The sRGB encoding (IEC 61966-2-1) in float64, with colour-science's signature."""
+    del function  # always "sRGB"
+    lin = np.asarray(v, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        curve = 1.055 * np.power(np.maximum(lin, 0.0031308), 1.0 / 2.4) - 0.055
+    return np.where(lin <= 0.0031308, 12.92 * lin, curve)
 
 
 def overexposure_mask(

@@ -457,3 +457,24 @@ class TestLazyColourImport:
         out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
         assert out.returncode == 0, out.stderr
         assert out.stdout.split() == ["False", "True"]
+
+    def test_encoding_never_imports_colour_science(self):
+        """Outputs for display (relight's PLY colours, re-render figures) need only encoding."""
+        import subprocess
+        import sys
+
+        code = (
+            "import sys, numpy as np\n"
+            "from relight.linearise import linear_to_srgb\n"
+            "linear_to_srgb(np.linspace(-0.1, 1.5, 11, dtype=np.float32))\n"
+            "print('colour' in sys.modules)\n"
+        )
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+        assert out.returncode == 0, out.stderr
+        assert out.stdout.split() == ["False"]
+
+    def test_encoding_outside_unit_range_matches_colour(self):
+        """Negative and over-range values (NaN too) follow colour-science's sRGB encoding."""
+        lin = np.array([-0.5, -1e-4, 0.0, 1.0, 1.7, 40.0, np.nan], np.float64)
+        want = colour.cctf_encoding(lin, function="sRGB")
+        np.testing.assert_allclose(linear_to_srgb(lin), want, rtol=1e-6, atol=1e-9)
