@@ -541,11 +541,24 @@ class ForwardModelScorer:
 # --------------------------------------------------------------------------------------------
 
 
-def time_to_reach(curve: Sequence[tuple[float, float]], level: float) -> float | None:
-    """First time at which a (seconds, PSNR) curve, sampled as given, reaches ``level``."""
+def time_to_reach(
+    curve: Sequence[tuple[float, float]], level: float, interpolate: bool = False
+) -> float | None:
+    """First time at which a (seconds, PSNR) curve, sampled as given, reaches ``level``.
+
+    The curve is scored at a few epochs only, so the first scored point at or above ``level``
+    is up to one scoring interval late. With ``interpolate`` the crossing is placed by linear
+    interpolation between that point and the one before it (the estimate the report quotes
+    beside the sampled time).
+    """
+    previous: tuple[float, float] | None = None
     for seconds, value in sorted(curve):
         if value >= level:
-            return seconds
+            if not interpolate or previous is None or value <= previous[1]:
+                return seconds
+            t0, v0 = previous
+            return t0 + (seconds - t0) * (level - v0) / (value - v0)
+        previous = (seconds, value)
     return None
 
 
@@ -703,6 +716,9 @@ def report(
         "",
         "### Time to reach a held-out relit PSNR-H",
         "",
+        "Adam's time is its first scored epoch at or above the level; in brackets, the crossing "
+        "interpolated linearly between that epoch and the one scored before it.",
+        "",
         "| target | level (dB) | ours | Adam, Mitsuba-scored | ratio | Adam, scored by our "
         "forward model | ratio |",
         "|---|---|---|---|---|---|---|",
@@ -712,13 +728,17 @@ def report(
         row = f"| {label} | {level:.2f} | {_fmt_time(t_ours, final['seconds'])} "
         for curve in adam_curves.values():
             t_adam = time_to_reach(curve, level - 1e-9)
-            if t_ours is not None and t_adam is not None:
-                ratio = f"{t_adam / t_ours:.1f}x"
+            t_interp = time_to_reach(curve, level - 1e-9, interpolate=True)
+            if t_ours is not None and t_adam is not None and t_interp is not None:
+                ratio = f"{t_adam / t_ours:.1f}x ({t_interp / t_ours:.1f}x)"
             elif t_ours is not None:
                 ratio = f"> {budget / t_ours:.1f}x"
             else:
                 ratio = "-"
-            row += f"| {_fmt_time(t_adam, budget)} | {ratio} "
+            cell = _fmt_time(t_adam, budget)
+            if t_interp is not None and t_adam is not None:
+                cell += f" ({t_interp:.0f} s)"
+            row += f"| {cell} | {ratio} "
         lines.append(row + "|")
     lines += [
         "",

@@ -28,8 +28,9 @@ writes them to ``DIR/sweep.md`` and draws ``IMG_DIR/sweep_pareto.png`` (relit PS
 held-out photos against the wall time of the stages after the photos, the Pareto front drawn, the
 default marked) and ``IMG_DIR/sweep_albedo.png`` (albedo PSNR against the same time).
 
-``--quick`` is the reduced design (four scenes, the one-factor sweeps on the centre scene, a few
-points on the others; 21 points, about 70 minutes on 2 shared cores). Without it the full design
+``--quick`` is the reduced design (seven scenes: the one-factor sweeps on the centre scene, the
+centre and n = 16 on the others, among them the diffuse-, glossy- and specular-only spheres; 27
+points, about 90 minutes on 2 shared cores). Without it the full design
 runs (every scene, every factor, the grid; 144 points, many hours).
 
 ``--liberty RESULTS_DIR`` (e.g. ``results/liberty`` of a finished run) sweeps only the inverse
@@ -278,7 +279,14 @@ def design(quick: bool, defaults: dict[str, Any]) -> list[Point]:
             )
         )
         points += _vertex_points(["sphere_mixed_probes_sub3"], base)
-        for scene in ("sphere_mixed_same", "bust_mixed_probes", "bunny_mixed_probes"):
+        for scene in (
+            "sphere_mixed_same",
+            "bust_mixed_probes",
+            "bunny_mixed_probes",
+            "sphere_diffuse_probes",
+            "sphere_glossy_probes",
+            "sphere_specular_probes",
+        ):
             points += _one_factor(scene, ["resolution"], defaults, base, only=["n=16"])
         return points
     base = {}
