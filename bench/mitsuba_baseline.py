@@ -904,7 +904,8 @@ def main() -> None:
             ("ours, true albedo", final["truth_psnr_h"], (240, 150, 120)),
             ("Mitsuba, true albedo", ceiling, (120, 160, 240)),
         ],
-        f"{scene.stem}: held-out relit PSNR-H vs time, 2 shared cores, {time.strftime('%Y-%m-%d')}",
+        f"{scene.stem}: held-out relit PSNR-H vs time, 2 cores, one run, "
+        f"{time.strftime('%Y-%m-%d')}",
     )
     print(f"\nwrote {args.notes} and {args.figure}")
 
