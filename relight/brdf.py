@@ -39,7 +39,6 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 import numpy.typing as npt
 from numpy.polynomial.legendre import leggauss
-from scipy.optimize import minimize_scalar
 
 from relight import sphere
 
@@ -616,6 +615,9 @@ class Lafortune:
         peak = float(values[best])
         lo = theta[max(best - 1, 0)]
         hi = theta[min(best + 1, theta.size - 1)]
+        # Imported here: scipy.optimize takes about 0.25 s, and only Lafortune lobes need it.
+        from scipy.optimize import minimize_scalar
+
         res = minimize_scalar(
             lambda t: -float(self._raw_albedo_theta(np.array([t]), n_)[0]),
             bounds=(float(lo), float(hi)),

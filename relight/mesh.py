@@ -10,11 +10,14 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import trimesh
 
 from relight.imageio import atomic_path
+
+if TYPE_CHECKING:
+    import trimesh
 
 __all__ = ["Mesh", "MeshError", "load_mesh", "save_mesh_ply", "vertex_areas", "vertex_normals"]
 
@@ -201,6 +204,85 @@ def _read_obj(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return np.array(vertices, dtype=np.float64), np.array(faces, dtype=np.int64).reshape(-1, 3)
 
 
+# Scalar property types of the PLY format (both spellings) as little-endian NumPy types.
+_PLY_SCALARS = {
+    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
+    "short": "<i2", "int16": "<i2", "ushort": "<u2", "uint16": "<u2",
+    "int": "<i4", "int32": "<i4", "uint": "<u4", "uint32": "<u4",
+    "float": "<f4", "float32": "<f4", "double": "<f8", "float64": "<f8",
+}  # fmt: skip
+_PLY_HEADER_LIMIT = 1 << 16
+
+
+def _read_binary_ply(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None] | None:
+    """Vertices, triangles and stored normals of the PLY layout :func:`save_mesh_ply` writes.
+
+    That layout is binary little-endian with exactly two elements: ``vertex`` with scalar
+    properties (``x``, ``y``, ``z`` among them), then ``face`` with one ``list uchar int``
+    (or ``uint``) property ``vertex_indices`` / ``vertex_index``, every face a triangle, and
+    nothing after the faces. Read with NumPy in a few milliseconds, so the per-photo jobs
+    that only read the workflow's own meshes need not import trimesh (about 0.4 s each).
+    Returns None for any other file, which :func:`load_mesh` hands to trimesh.
+    """
+    with open(path, "rb") as fh:
+        head = fh.read(_PLY_HEADER_LIMIT)
+        end = head.find(b"end_header\n")
+        if not head.startswith(b"ply\n") or end < 0:
+            return None
+        offset = end + len(b"end_header\n")
+        lines = head[:end].decode("ascii", errors="replace").splitlines()[1:]
+        vertex_props: list[tuple[str, str]] = []
+        n_vertices = n_faces = -1
+        element = None
+        for line in lines:
+            words = line.split()
+            if not words or words[0] in ("comment", "obj_info"):
+                continue
+            if words[0] == "format":
+                if words[1:] != ["binary_little_endian", "1.0"]:
+                    return None
+            elif words[0] == "element" and len(words) == 3 and words[2].isdigit():
+                element = words[1]
+                if element == "vertex" and n_vertices < 0 and n_faces < 0:
+                    n_vertices = int(words[2])
+                elif element == "face" and n_vertices >= 0 and n_faces < 0:
+                    n_faces = int(words[2])
+                else:
+                    return None
+            elif words[0] == "property" and element == "vertex" and len(words) == 3:
+                if words[1] not in _PLY_SCALARS:
+                    return None
+                vertex_props.append((words[2], _PLY_SCALARS[words[1]]))
+            elif words[0] == "property" and element == "face" and len(words) == 5:
+                if words[1:4] not in (["list", "uchar", "int"], ["list", "uchar", "uint"]):
+                    return None
+                if words[4] not in ("vertex_indices", "vertex_index"):
+                    return None
+                element = "face-done"
+            else:
+                return None
+        names = [k for k, _ in vertex_props]
+        if element != "face-done" or not {"x", "y", "z"} <= set(names):
+            return None
+        if len(set(names)) != len(names):
+            return None
+        vertex_dtype = np.dtype(vertex_props)
+        face_dtype = np.dtype([("n", "u1"), ("i", "<i4", (3,))])
+        size = offset + n_vertices * vertex_dtype.itemsize + n_faces * face_dtype.itemsize
+        if path.stat().st_size != size:  # other face sizes, trailing data, truncation
+            return None
+        fh.seek(offset)
+        vert = np.fromfile(fh, dtype=vertex_dtype, count=n_vertices)
+        face = np.fromfile(fh, dtype=face_dtype, count=n_faces)
+    if np.any(face["n"] != 3):
+        return None
+    vertices = np.stack([vert["x"], vert["y"], vert["z"]], axis=1).astype(np.float64)
+    normals = None
+    if {"nx", "ny", "nz"} <= set(names):
+        normals = np.stack([vert["nx"], vert["ny"], vert["nz"]], axis=1).astype(np.float64)
+    return vertices, face["i"].astype(np.int64), normals
+
+
 def _ply_normals(loaded: trimesh.Trimesh) -> np.ndarray | None:
     """Normals stored in a PLY file (binary: structured array; ASCII: dict of columns)."""
     raw = loaded.metadata.get("_ply_raw", {}).get("vertex", {}).get("data")
@@ -235,6 +317,12 @@ def load_mesh(path: str | Path) -> Mesh:
     if path.suffix.lower() == ".obj":
         vertices, faces = _read_obj(path)
         return make_mesh(vertices, faces, source=str(path))
+    if path.suffix.lower() == ".ply":
+        fast = _read_binary_ply(path)
+        if fast is not None:
+            return make_mesh(fast[0], fast[1], fast[2], source=str(path))
+    import trimesh  # only for other formats and layouts: importing it costs about 0.4 s
+
     try:
         loaded = trimesh.load(path, process=False, force="mesh")
     except Exception as err:  # trimesh raises many kinds
