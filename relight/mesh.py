@@ -234,6 +234,7 @@ def _read_binary_ply(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | N
         vertex_props: list[tuple[str, str]] = []
         n_vertices = n_faces = -1
         element = None
+        index_type = "<i4"
         for line in lines:
             words = line.split()
             if not words or words[0] in ("comment", "obj_info"):
@@ -256,6 +257,7 @@ def _read_binary_ply(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | N
             elif words[0] == "property" and element == "face" and len(words) == 5:
                 if words[1:4] not in (["list", "uchar", "int"], ["list", "uchar", "uint"]):
                     return None
+                index_type = "<u4" if words[3] == "uint" else "<i4"
                 if words[4] not in ("vertex_indices", "vertex_index"):
                     return None
                 element = "face-done"
@@ -267,7 +269,7 @@ def _read_binary_ply(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | N
         if len(set(names)) != len(names):
             return None
         vertex_dtype = np.dtype(vertex_props)
-        face_dtype = np.dtype([("n", "u1"), ("i", "<i4", (3,))])
+        face_dtype = np.dtype([("n", "u1"), ("i", index_type, (3,))])
         size = offset + n_vertices * vertex_dtype.itemsize + n_faces * face_dtype.itemsize
         if path.stat().st_size != size:  # other face sizes, trailing data, truncation
             return None
