@@ -4,7 +4,9 @@ Usage: python bench/mitsuba_baseline.py [--workdir DIR] [--scene YAML] [--adam-b
 
 One run, on one machine, of both methods on the same synthetic scene (default
 bench/scenes/baseline_diffuse.yaml: diffuse, two materials, 12 linear EXR photos of 256 px under
-rotated light probes, 4 held-out photos under other lights):
+rotated light probes, 4 held-out photos under other lights; ``baseline_diffuse_512.yaml`` and
+``_1024.yaml`` are the same scene with larger photos, where the baseline's per-pixel cost grows
+and ours does not):
 
 * **Ours.** The workflow (Snakemake) up to ``evaluate``, once per ``inverse.max_iterations`` in
   ``--iterations`` (only ``relight`` and ``evaluate`` rerun). A point of our curve is the wall
