@@ -1,0 +1,29 @@
+# eval_diffuse.yaml with an untextured albedo (synthetic.texture_contrast 0): each material one
+# colour, as the paper's model of a few materials blended per vertex assumes. Separates the
+# error the texture adds (a sample averages it over its footprint) from the inverse renderer's own.
+description: Accuracy scene, two diffuse materials, light probes, untextured albedo.
+synthetic:
+  mesh: procedural
+  subdivisions: 5
+  n_photos: 24
+  n_test_photos: 4
+  width: 384
+  height: 384
+  spp: 128
+  format: exr
+  texture_contrast: 0.0
+  envmaps:
+    - ../../../shared/data/envmaps/uffizi.hdr
+    - ../../../shared/data/envmaps/grace.hdr
+    - ../../../shared/data/envmaps/pisa.hdr
+    - ../../../shared/data/envmaps/ennis.hdr
+    - ../../../shared/data/envmaps/forest_slope_1k.hdr
+    - ../../../shared/data/envmaps/potsdamer_platz_1k.hdr
+    - ../../../shared/data/envmaps/studio_small_03_1k.hdr
+    - ../../../shared/data/envmaps/venice_sunset_1k.hdr
+  materials:
+    - {colour: [0.70, 0.32, 0.20], lobes: [0.0, 0.0]}
+    - {colour: [0.20, 0.45, 0.70], lobes: [0.0, 0.0]}
+  seed: 4
+reflectance:
+  n_materials: 2

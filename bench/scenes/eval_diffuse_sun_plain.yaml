@@ -1,0 +1,21 @@
+# eval_diffuse_sun.yaml with an untextured albedo (synthetic.texture_contrast 0): each material one
+# colour, as the paper's model of a few materials blended per vertex assumes. Separates the
+# error the texture adds (a sample averages it over its footprint) from the inverse renderer's own.
+description: Accuracy scene, two diffuse materials, a sun and sky per photo, untextured albedo.
+synthetic:
+  mesh: procedural
+  subdivisions: 5
+  n_photos: 24
+  n_test_photos: 4
+  width: 384
+  height: 384
+  spp: 128
+  format: exr
+  texture_contrast: 0.0
+  envmaps: []
+  materials:
+    - {colour: [0.70, 0.32, 0.20], lobes: [0.0, 0.0]}
+    - {colour: [0.20, 0.45, 0.70], lobes: [0.0, 0.0]}
+  seed: 4
+reflectance:
+  n_materials: 2
