@@ -442,26 +442,21 @@ def run_point(
 
 def _liberty_points(defaults: dict[str, Any]) -> list[Point]:
     points = [Point(scene="liberty", factor="default", label="default")]
-    for value in (1, 2, 4, 6):
-        if value != defaults["inverse"]["max_iterations"]:
-            points.append(
-                Point(
-                    scene="liberty",
-                    factor="max_iterations",
-                    label=f"iterations={value}",
-                    settings={"inverse": {"max_iterations": value}},
+    levels = (
+        ("max_iterations", "max_iterations", "iterations={}", (1, 2, 4, 6)),
+        ("rows_per_texel", "lighting_rows_per_texel", "rows/texel={}", (4, 2)),
+    )
+    for factor, key, label, values in levels:
+        for value in values:
+            if value != defaults["inverse"][key]:
+                points.append(
+                    Point(
+                        scene="liberty",
+                        factor=factor,
+                        label=label.format(value),
+                        settings={"inverse": {key: value}},
+                    )
                 )
-            )
-    for value in (4, 2):
-        if value != defaults["inverse"]["lighting_rows_per_texel"]:
-            points.append(
-                Point(
-                    scene="liberty",
-                    factor="rows_per_texel",
-                    label=f"rows/texel={value}",
-                    settings={"inverse": {"lighting_rows_per_texel": value}},
-                )
-            )
     return points
 
 

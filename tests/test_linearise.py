@@ -25,6 +25,8 @@ from relight.linearise import (
     srgb_to_linear,
 )
 
+from .fresh_python import stdout_words
+
 with warnings.catch_warnings():
     warnings.filterwarnings("ignore", message='"Matplotlib" related API features')
     import colour
@@ -439,9 +441,6 @@ class TestLinearInputSkipsDecoding:
 class TestLazyColourImport:
     def test_linear_photos_never_import_colour_science(self):
         """colour-science (about 1.1 s to import) is loaded only to decode sRGB photos."""
-        import subprocess
-        import sys
-
         code = (
             "import sys, numpy as np\n"
             "from relight.imageio import Photo\n"
@@ -454,24 +453,17 @@ class TestLazyColourImport:
             "srgb_to_linear(np.array([0.5], np.float32))\n"
             "print('colour' in sys.modules)\n"
         )
-        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-        assert out.returncode == 0, out.stderr
-        assert out.stdout.split() == ["False", "True"]
+        assert stdout_words(code) == ["False", "True"]
 
     def test_encoding_never_imports_colour_science(self):
         """Outputs for display (relight's PLY colours, re-render figures) need only encoding."""
-        import subprocess
-        import sys
-
         code = (
             "import sys, numpy as np\n"
             "from relight.linearise import linear_to_srgb\n"
             "linear_to_srgb(np.linspace(-0.1, 1.5, 11, dtype=np.float32))\n"
             "print('colour' in sys.modules)\n"
         )
-        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-        assert out.returncode == 0, out.stderr
-        assert out.stdout.split() == ["False"]
+        assert stdout_words(code) == ["False"]
 
     def test_encoding_outside_unit_range_matches_colour(self):
         """Negative and over-range values (NaN too) follow colour-science's sRGB encoding."""

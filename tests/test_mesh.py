@@ -13,6 +13,8 @@ from relight.mesh import (
     vertex_normals,
 )
 
+from .fresh_python import stdout_words
+
 
 @pytest.fixture
 def sphere():
@@ -157,9 +159,6 @@ class TestBinaryPlyReader:
             load_mesh(tmp_path / "cut.ply")
 
     def test_reading_the_workflows_meshes_never_imports_trimesh(self, sphere, tmp_path):
-        import subprocess
-        import sys
-
         v, f = sphere
         save_mesh_ply(tmp_path / "m.ply", make_mesh(v, f))
         code = (
@@ -168,6 +167,4 @@ class TestBinaryPlyReader:
             f"m = load_mesh({str(tmp_path / 'm.ply')!r})\n"
             "print(m.n_vertices, 'trimesh' in sys.modules)\n"
         )
-        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-        assert out.returncode == 0, out.stderr
-        assert out.stdout.split() == [str(len(v)), "False"]
+        assert stdout_words(code) == [str(len(v)), "False"]

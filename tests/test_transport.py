@@ -19,7 +19,12 @@ from relight.brdf import BRDFBasis, Lambert, Phong
 from relight.mesh import Mesh, make_mesh, save_mesh_ply
 from relight.samples import PhotoSamples, gather
 from relight.synthetic import procedural_mesh
-from relight.transport import TransportOptions, assemble_transport, transport_for_samples
+from relight.transport import (
+    Transport,
+    TransportOptions,
+    assemble_transport,
+    transport_for_samples,
+)
 from relight.visibility import Visibility, VisibilityOptions, compute_visibility
 
 BASIS = BRDFBasis((Lambert(), Phong(50)))
@@ -75,6 +80,19 @@ def files(tmp_path_factory: pytest.TempPathFactory) -> Files:
     return Files(root, mesh, vis)
 
 
+def _transport_of(samples: PhotoSamples, root: Path, tmp_path: Path) -> Transport:
+    """transport_for_samples of one photo's ``samples`` with the fixture's mesh and visibility."""
+    samples.save(tmp_path / "one.npz", photo="one.png")
+    gather([tmp_path / "one.npz"], tmp_path / "samples.npz")
+    return transport_for_samples(
+        root / "mesh.ply",
+        tmp_path / "samples.npz",
+        root / "visibility.npz",
+        BASIS,
+        TransportOptions(),
+    )
+
+
 class TestTransportForSamples:
     def test_resolution_from_visibility_and_k_capped(self, files: Files) -> None:
         """n = 8 from the visibility file, K = 128 capped at n^2 = 64; rows as the kernel's."""
@@ -120,16 +138,8 @@ class TestTransportForSamples:
         rng = np.random.default_rng(2)
         s = _photo_samples(rng, files.mesh.vertices, 10)
         s = replace(s, confidence=np.zeros(10, np.float32))
-        s.save(tmp_path / "z.npz", photo="z.png")
-        gather([tmp_path / "z.npz"], tmp_path / "samples.npz")
         with pytest.raises(ValueError, match=r"samples\.npz: no sample has positive confidence"):
-            transport_for_samples(
-                root / "mesh.ply",
-                tmp_path / "samples.npz",
-                root / "visibility.npz",
-                BASIS,
-                TransportOptions(),
-            )
+            _transport_of(s, root, tmp_path)
 
     def test_samples_of_another_mesh(self, files: Files, tmp_path: Path) -> None:
         """A vertex index past the mesh: the error names both files and the counts."""
@@ -137,13 +147,5 @@ class TestTransportForSamples:
         rng = np.random.default_rng(4)
         s = _photo_samples(rng, np.zeros((1000, 3)), 10)
         s = replace(s, vertex=np.arange(990, 1000, dtype=np.int32))
-        s.save(tmp_path / "far.npz", photo="far.png")
-        gather([tmp_path / "far.npz"], tmp_path / "samples.npz")
         with pytest.raises(ValueError, match=r"do not match the mesh .*\(162 vertices"):
-            transport_for_samples(
-                root / "mesh.ply",
-                tmp_path / "samples.npz",
-                root / "visibility.npz",
-                BASIS,
-                TransportOptions(),
-            )
+            _transport_of(s, root, tmp_path)
