@@ -63,7 +63,11 @@ inverse:
   blend_l1: 0.0
   # Gauge: mean diffuse albedo of the observed vertices.
   reference_albedo: 0.5
-  specular_fraction: 0.05
+  # Initial weight of the specular lobes relative to the diffuse albedo. With a list, the first
+  # iteration runs from each and the lowest robust objective goes on (one iteration more per
+  # extra value): started at 0.05, a diffuse object keeps spurious highlights; started at 0, a
+  # glossy one settles slower (docs/benchmarks.md).
+  specular_fraction: [0.0, 0.05]
   # Drop a specular basis BRDF whose share of the predicted radiance stays below this for two
   # iterations (logged; 0: keep all).
   drop_lobe_share: 1.0e-4

@@ -100,8 +100,14 @@ class InverseOptions:
         Lambert and the broad lobes) for no gain in relighting.
     reference_albedo : float
         The gauge: the mean diffuse albedo over the observed vertices, every channel.
-    specular_fraction : float
-        Initial weight of the non-Lambert basis BRDFs relative to the diffuse albedo.
+    specular_fraction : float or tuple of float
+        Initial weight of the non-Lambert basis BRDFs relative to the diffuse albedo. With
+        several values, the first outer iteration is run from each and the one with the
+        lowest robust objective goes on (the others cost one iteration each). The default
+        tries 0 and 0.05: on the Mitsuba scenes of ``docs/benchmarks.md`` a diffuse object
+        started at 0.05 keeps spurious highlights for many iterations (8 dB of relit PSNR-H),
+        and a glossy one started at 0 settles slower; the first iteration's objective tells
+        them apart.
     chroma_weighted : bool
         Chroma-weighted HSV features for the k-means (:func:`relight.reflectance.hsv_kmeans_init`).
     seed : int
@@ -129,7 +135,7 @@ class InverseOptions:
     material_iterations: int = 4
     blend_l1: float = 0.0
     reference_albedo: float = 0.5
-    specular_fraction: float = 0.05
+    specular_fraction: float | tuple[float, ...] = (0.0, 0.05)
     chroma_weighted: bool = True
     seed: int = 0
     threads: int = 0
@@ -156,7 +162,6 @@ class InverseOptions:
             "tol",
             "blend_l1",
             "reference_albedo",
-            "specular_fraction",
             "lighting_rows_per_texel",
             "min_irradiance",
             "max_albedo_ratio",
@@ -169,6 +174,21 @@ class InverseOptions:
                 raise ValueError(f"{name}={value!r} but expected a finite number >= 0")
         if self.reference_albedo <= 0:
             raise ValueError(f"{self.reference_albedo=} but expected > 0")
+        starts = self.specular_fraction
+        values = list(starts) if isinstance(starts, list | tuple) else [starts]
+        if not values or any(
+            isinstance(v, bool)
+            or not isinstance(v, int | float)
+            or not (math.isfinite(v) and v >= 0)
+            for v in values
+        ):
+            raise ValueError(
+                f"specular_fraction={starts!r} but expected a finite number >= 0 or a "
+                "non-empty list of them"
+            )
+        self.specular_fraction = (
+            tuple(float(v) for v in values) if len(values) > 1 else float(values[0])
+        )
         if not isinstance(self.chroma_weighted, bool):
             raise ValueError(f"{self.chroma_weighted=} but expected a bool")
 
@@ -269,6 +289,9 @@ class InverseResult:
     lobes_dropped : list of dict
         Each drop of basis BRDFs (``options.drop_lobe_share``): the iteration, the lobe indices
         and their shares of the predicted radiance.
+    start : dict
+        With several ``options.specular_fraction`` values: each one, its first iteration's
+        robust objective and seconds, and the one chosen; empty otherwise.
     """
 
     light: Float64Array
@@ -286,6 +309,7 @@ class InverseResult:
     gauge: dict[str, Any]
     seconds: dict[str, float]
     lobes_dropped: list[dict[str, Any]] = field(default_factory=list)
+    start: dict[str, Any] = field(default_factory=dict)
 
 
 def photo_ranges(photo: np.ndarray, n_photos: int) -> list[slice]:
@@ -385,6 +409,47 @@ def invert(
         a photo has none (its lighting would be undetermined; drop it first).
     """
     opts = InverseOptions() if options is None else options
+    starts = opts.specular_fraction
+    if not isinstance(starts, tuple):
+        return _invert(transport, samples, opts, progress=progress)
+    probes = [
+        _invert(transport, samples, replace(opts, specular_fraction=f, max_iterations=1))
+        for f in starts
+    ]
+    objectives = [r.history[-1]["objective"] for r in probes]
+    best = int(np.argmin(objectives))
+    log.info(
+        "inverse: first iteration from specular_fraction %s: robust objective %s; going on from %g",
+        ", ".join(f"{f:g}" for f in starts),
+        ", ".join(f"{v:.6g}" for v in objectives),
+        starts[best],
+    )
+    start = {
+        "specular_fraction": list(starts),
+        "objective": objectives,
+        "chosen": starts[best],
+        "seconds": [round(r.seconds["total"], 3) for r in probes],
+    }
+    chosen = replace(opts, specular_fraction=starts[best])
+    if progress is not None:
+        progress(probes[best].history[-1])
+    if opts.max_iterations == 1:
+        return replace(probes[best], start=start)
+    result = _invert(transport, samples, chosen, progress=progress, resume=probes[best])
+    seconds = dict(result.seconds)
+    seconds["total"] += sum(r.seconds["total"] for k, r in enumerate(probes) if k != best)
+    return replace(result, start=start, seconds=seconds)
+
+
+def _invert(
+    transport: Transport,
+    samples: SampleSet,
+    opts: InverseOptions,
+    *,
+    progress: Callable[[dict[str, Any]], None] | None = None,
+    resume: InverseResult | None = None,
+) -> InverseResult:
+    """:func:`invert` from one start; ``resume``: go on from that result's iterations."""
     t_start = time.perf_counter()
     p_total = samples.vertex.shape[0]
     if transport.n_samples != p_total:
@@ -479,10 +544,13 @@ def invert(
         cluster_colours,
         np.pi * lambert,
         basis_size=n_b,
-        specular_fraction=opts.specular_fraction,
+        specular_fraction=float(opts.specular_fraction),  # type: ignore[arg-type]
     )
     observed = valid.copy()
     light = np.zeros((n_i, n, n, 3))
+    if resume is not None:  # the state after resume's iterations (its gauge included)
+        c, beta, labels = resume.c.copy(), resume.beta.copy(), resume.labels
+        light = resume.light / y_scale
     seconds["init"] = time.perf_counter() - t0
     log.info(
         "inverse: %d samples, %d vertices (%d observed), %d photos, n = %d, %d lobes, "
@@ -499,6 +567,15 @@ def invert(
     history: list[dict[str, Any]] = []
     diagnostics: list[dict[str, Any]] = [{} for _ in range(n_i)]
     total_scale = np.ones(3)
+    first_iteration = 1
+    if resume is not None:
+        history = [dict(h) for h in resume.history]
+        diagnostics = [dict(d) for d in resume.lighting]
+        total_scale = np.array(resume.gauge["light_scale_applied"], dtype=np.float64)
+        first_iteration = resume.iterations + 1
+        lobes_dropped = [dict(d) for d in resume.lobes_dropped]
+        for key in seconds:
+            seconds[key] += resume.seconds.get(key, 0.0)
     weights_pc = np.zeros((p_total, 3))
     a = np.zeros((p_total, n_b, 3), dtype=np.float32)
 
@@ -512,10 +589,10 @@ def invert(
             omega, _ = _irls_all(residual(sl, w_), kappa[sl], y[sl], opts.lighting)
             weights_pc[sl] = kappa[sl, None] * omega
 
-    previous = math.inf
+    previous = history[-1]["objective"] if history else math.inf
     converged = False
-    iteration = 0
-    for iteration in range(1, opts.max_iterations + 1):
+    iteration = first_iteration - 1
+    for iteration in range(first_iteration, opts.max_iterations + 1):
         t_it = time.perf_counter()
         w = refl.vertex_weights(beta, c)
         step_seconds: dict[str, float] = {}
@@ -734,6 +811,8 @@ def invert(
         r = residual(sl, w)
         photo_rmse[i] = np.sqrt(np.mean(r[used[sl]] ** 2, axis=0)) * y_scale
     seconds["total"] = time.perf_counter() - t_start
+    if resume is not None:
+        seconds["total"] += resume.seconds["total"]
     gauge = {
         "convention": (
             "mean diffuse albedo (Lambert weight) over the observed vertices equals "
@@ -870,6 +949,7 @@ def run_relight(
         "lobes_dropped": [
             {**d, "names": [basis.names[b] for b in d["lobes"]]} for d in result.lobes_dropped
         ],
+        "start": result.start,
         "seconds": {k: round(v, 3) for k, v in result.seconds.items()},
         "options": _options_dict(options),
     }

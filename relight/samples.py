@@ -4,7 +4,7 @@ For a vertex x and a photo with camera centre C, the sample is kept when x proje
 image (``border_px`` away from its edges), faces the camera, and the segment from x to C is not
 blocked by the mesh (embree, origin offset along the normal). Its colour is the photo's linear
 RGB averaged over the vertex's footprint: the vertex's area (one third of its faces' areas,
-scaled by ``footprint_scale``) as a disc facing the camera, projected into the image, and
+scaled by ``footprint_scale``) as a disc in its tangent plane, projected into the image, and
 averaged over the square of the same area around the projection, exactly (summed-area tables),
 never less than one pixel. Pixels outside the photo's validity mask (overexposed, invalid, or
 outside the user's mask) are left out of that average, and a sample whose footprint is less than
@@ -209,25 +209,22 @@ def box_means(
 
 
 def _footprint_px(
-    view: View, points: np.ndarray, dirs_to_cam: np.ndarray, radius: np.ndarray
+    view: View, points: np.ndarray, tangents: np.ndarray, radius: np.ndarray
 ) -> np.ndarray:
-    """Projected diameter of discs of ``radius`` facing the camera, any camera model.
+    """Projected diameter of discs of ``radius`` lying in the surface, any camera model.
 
-    The disc is measured along two perpendicular radii in the camera's image-plane axes (x and
-    y of the camera frame, made perpendicular to the line of sight); the diameter returned is
-    that of the circle of the same projected area.
+    The disc's two radii along ``tangents`` (k, 2, 3), orthonormal vectors of each vertex's
+    tangent plane, are projected; the disc's image is, to first order, the ellipse they span,
+    of area ``pi |d1 x d2|``. The diameter returned is that of the circle of the same area, so
+    a surface seen at a grazing angle gets a footprint that shrinks with cos(view angle) in
+    area, as its own pixels do.
     """
-    rot = view.cam_from_world[:, :3]
-    axes = []
-    for row in (rot[0], rot[1]):  # the camera's x and y axes in world coordinates
-        side = row[None, :] - np.einsum("kj,j->k", dirs_to_cam, row)[:, None] * dirs_to_cam
-        axes.append(side / np.linalg.norm(side, axis=1, keepdims=True))
     uv0, _ = view.project(points)
-    uv1, _ = view.project(points + axes[0] * radius[:, None])
-    uv2, _ = view.project(points + axes[1] * radius[:, None])
-    a = np.linalg.norm(uv1 - uv0, axis=1)
-    b = np.linalg.norm(uv2 - uv0, axis=1)
-    return np.asarray(2.0 * np.sqrt(a * b))
+    uv1, _ = view.project(points + tangents[:, 0] * radius[:, None])
+    uv2, _ = view.project(points + tangents[:, 1] * radius[:, None])
+    d1, d2 = uv1 - uv0, uv2 - uv0
+    area = np.abs(d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0])
+    return np.asarray(2.0 * np.sqrt(area))
 
 
 def sample_photo(
@@ -297,8 +294,9 @@ def sample_photo(
         len(sel),
     )
 
+    frames, _ = local_frames(normals[sel])
     radius = options.footprint_scale * np.sqrt(areas[idx[sel]] / np.pi)
-    side = np.sqrt(np.pi) / 2 * _footprint_px(view, points[sel], dirs[sel], radius)
+    side = np.sqrt(np.pi) / 2 * _footprint_px(view, points[sel], frames[:, :2], radius)
     vmask = valid.astype(np.float64)
     # np.where, not a product: an invalid pixel may hold NaN or Inf (NaN * 0 is NaN)
     data = np.where(valid[..., None], image, 0.0)
@@ -311,7 +309,6 @@ def sample_photo(
     clean = valid_fraction >= options.min_valid_fraction
     flags = np.where(clean, 0, FLAG_INVALID_PIXELS) | np.where(grazing, FLAG_GRAZING, 0)
     confidence = np.where(flags == 0, cos_sel, 0.0)
-    frames, _ = local_frames(normals[sel])
     view_local = np.einsum("kij,kj->ki", frames, dirs[sel])
     return PhotoSamples(
         vertex=idx[sel].astype(np.int32),

@@ -257,7 +257,13 @@ class TestInvert:
             invert(
                 t,
                 diffuse,
-                InverseOptions(n_materials=2, max_iterations=8, tol=1e-7, drop_lobe_share=share),
+                InverseOptions(
+                    n_materials=2,
+                    max_iterations=8,
+                    tol=1e-7,
+                    drop_lobe_share=share,
+                    specular_fraction=0.05,  # a start with specular weight, which then fades
+                ),
             )
             for share in (1e-4, 0.0)
         ]
@@ -269,6 +275,42 @@ class TestInvert:
         np.testing.assert_allclose(dropped.weights, kept.weights, rtol=1e-6, atol=1e-9)
         with pytest.raises(ValueError, match="drop_lobe_share"):
             InverseOptions(drop_lobe_share=-1.0)
+
+    def test_several_specular_starts_go_on_from_the_lowest_first_objective(self, problem):
+        """Each start's first iteration is scored; the best goes on as if it had run alone.
+
+        On a diffuse truth the start without specular weight wins; the result then equals
+        the single-start fit from it (the resumed iterations repeat nothing).
+        """
+        t: Transport = problem["transport"]
+        s: SampleSet = problem["samples"]
+        w_true = problem["w_true"].copy()
+        w_true[:, 1:] = 0.0
+        rgb = np.zeros_like(s.rgb)
+        for i, sl in enumerate(photo_ranges(s.photo, s.n_photos)):
+            hat = haar2d(problem["lights"][i].transpose(2, 0, 1)).transpose(1, 2, 0)
+            rgb[sl] = t.subset(sl).radiance(hat, w_true[s.vertex[sl]])
+        diffuse = dataclasses.replace(s, rgb=rgb)
+        opts = InverseOptions(n_materials=2, max_iterations=4, specular_fraction=[0.0, 0.05])
+        assert opts.specular_fraction == (0.0, 0.05)
+        res = invert(t, diffuse, opts)
+        start = res.start
+        assert start["specular_fraction"] == [0.0, 0.05]
+        assert start["chosen"] == 0.0
+        assert start["objective"][0] < start["objective"][1]
+        assert res.iterations == 4 and len(res.history) == 4
+        alone = invert(t, diffuse, dataclasses.replace(opts, specular_fraction=0.0))
+        assert alone.start == {}
+        assert [h["objective"] for h in res.history] == pytest.approx(
+            [h["objective"] for h in alone.history], rel=1e-6
+        )
+        np.testing.assert_allclose(res.weights, alone.weights, rtol=1e-5, atol=1e-9)
+        np.testing.assert_allclose(res.light, alone.light, rtol=1e-5, atol=1e-9)
+        one = invert(t, diffuse, dataclasses.replace(opts, max_iterations=1))
+        assert one.iterations == 1 and one.start["chosen"] == 0.0
+        for bad in ([], [0.1, -0.1], [float("nan")], "0.1", True):
+            with pytest.raises(ValueError, match="specular_fraction"):
+                InverseOptions(specular_fraction=bad)
 
     def test_smoothness_grid_is_chosen_per_photo_and_shared_by_its_channels(self, problem):
         """Each photo's weight comes from the grid, on green, and serves all three channels."""

@@ -313,19 +313,16 @@ class TestSamplePhoto:
     def test_footprint_by_hand(self, plane):
         s = _sample(plane, _down_view(), _ramp_image())
         areas = vertex_areas(plane.vertices, plane.faces)[s.vertex]
+        # A disc of radius sqrt(A / pi) in the plane, as the square of the same area: side
+        # sqrt(A) in the world. The plane is parallel to the image plane, so a pinhole maps it
+        # by the one magnification F / H whatever the angle off the axis: sqrt(A) F / H pixels,
+        # for vertices seen straight on and obliquely alike (a disc facing the camera instead
+        # would grow off the axis by 1 / cos(alpha)^2 along the radius).
+        ref = np.sqrt(areas) * F / H_CAM
+        np.testing.assert_allclose(s.footprint_px, np.maximum(ref, 1.0), rtol=1e-3)
         dist = np.linalg.norm(_down_view().centre - plane.vertices[s.vertex], axis=1)
-        # A disc of radius sqrt(A / pi) facing the camera, as the square of the same area: side
-        # sqrt(A) in the world, sqrt(A) F / dist pixels on the optical axis. Off the axis at
-        # angle alpha a pinhole magnifies lengths across the line of sight by 1 / cos(alpha)
-        # to 1 / cos(alpha)^2, depending on their direction (plus 2 % for the disc's finite
-        # size: the radius is measured on one side only).
-        ref = np.sqrt(areas) * F / dist
-        cos_alpha = H_CAM / dist
-        assert np.all(s.footprint_px >= ref * (1 - 1e-4))
-        assert np.all(s.footprint_px <= ref / cos_alpha**2 * 1.02)
-        near_axis = np.abs(plane.vertices[s.vertex, :2]).max(1) < 0.3
-        assert near_axis.sum() >= 16
-        np.testing.assert_allclose(s.footprint_px[near_axis], ref[near_axis], rtol=0.035)
+        oblique = H_CAM / dist < 0.9
+        assert oblique.sum() >= 16
         assert np.all(s.footprint_px >= 1.0)
         twice = _sample(plane, _down_view(), _ramp_image(), footprint_scale=2.0)
         np.testing.assert_array_equal(twice.vertex, s.vertex)

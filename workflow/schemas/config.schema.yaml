@@ -195,10 +195,18 @@ properties:
           lighting carries the rest of the light/albedo scale).
         default: 0.5
       specular_fraction:
-        type: number
-        minimum: 0
-        description: Initial weight of the specular basis BRDFs relative to the diffuse albedo.
-        default: 0.05
+        oneOf:
+          - type: number
+            minimum: 0
+          - type: array
+            minItems: 1
+            items:
+              type: number
+              minimum: 0
+        description: >-
+          Initial weight of the specular basis BRDFs relative to the diffuse albedo. With a list,
+          the first outer iteration runs from each value and the lowest robust objective goes on.
+        default: [0.0, 0.05]
       seed:
         type: integer
         minimum: 0
