@@ -449,7 +449,12 @@ def _invert(
     progress: Callable[[dict[str, Any]], None] | None = None,
     resume: InverseResult | None = None,
 ) -> InverseResult:
-    """:func:`invert` from one start; ``resume``: go on from that result's iterations."""
+    """:func:`invert` from one start; ``resume``: go on from that result's iterations.
+
+    Going on takes the result's lights, materials, blending weights, history and gauge; the
+    count of iterations a lobe's share has stayed under ``drop_lobe_share`` starts again, so
+    a lobe that predicts nothing is dropped one iteration later than in an unbroken run.
+    """
     t_start = time.perf_counter()
     p_total = samples.vertex.shape[0]
     if transport.n_samples != p_total:
