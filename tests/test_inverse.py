@@ -94,6 +94,19 @@ def problem():
     return {"transport": transport, "samples": samples, "w_true": w_true, "lights": lights}
 
 
+def _diffuse_truth(problem) -> SampleSet:
+    """The problem's samples re-rendered with every specular weight of the truth at 0."""
+    t: Transport = problem["transport"]
+    s: SampleSet = problem["samples"]
+    w_true = problem["w_true"].copy()
+    w_true[:, 1:] = 0.0
+    rgb = np.zeros_like(s.rgb)
+    for i, sl in enumerate(photo_ranges(s.photo, s.n_photos)):
+        hat = haar2d(problem["lights"][i].transpose(2, 0, 1)).transpose(1, 2, 0)
+        rgb[sl] = t.subset(sl).radiance(hat, w_true[s.vertex[sl]])
+    return dataclasses.replace(s, rgb=rgb)
+
+
 class TestTransportLayout:
     def test_rows_combined_and_subset_agree(self, problem):
         t: Transport = problem["transport"]
@@ -245,14 +258,7 @@ class TestInvert:
         weights are exactly 0. Phong 500 keeps a small weight (max 0.009): not dropped.
         """
         t: Transport = problem["transport"]
-        s: SampleSet = problem["samples"]
-        w_true = problem["w_true"].copy()
-        w_true[:, 1:] = 0.0
-        rgb = np.zeros_like(s.rgb)
-        for i, sl in enumerate(photo_ranges(s.photo, s.n_photos)):
-            hat = haar2d(problem["lights"][i].transpose(2, 0, 1)).transpose(1, 2, 0)
-            rgb[sl] = t.subset(sl).radiance(hat, w_true[s.vertex[sl]])
-        diffuse = dataclasses.replace(s, rgb=rgb)
+        diffuse = _diffuse_truth(problem)
         fits = [
             invert(
                 t,
@@ -283,14 +289,7 @@ class TestInvert:
         the single-start fit from it (the resumed iterations repeat nothing).
         """
         t: Transport = problem["transport"]
-        s: SampleSet = problem["samples"]
-        w_true = problem["w_true"].copy()
-        w_true[:, 1:] = 0.0
-        rgb = np.zeros_like(s.rgb)
-        for i, sl in enumerate(photo_ranges(s.photo, s.n_photos)):
-            hat = haar2d(problem["lights"][i].transpose(2, 0, 1)).transpose(1, 2, 0)
-            rgb[sl] = t.subset(sl).radiance(hat, w_true[s.vertex[sl]])
-        diffuse = dataclasses.replace(s, rgb=rgb)
+        diffuse = _diffuse_truth(problem)
         opts = InverseOptions(n_materials=2, max_iterations=4, specular_fraction=[0.0, 0.05])
         assert opts.specular_fraction == (0.0, 0.05)
         res = invert(t, diffuse, opts)
