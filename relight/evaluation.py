@@ -8,8 +8,11 @@ The protocol follows Stanford-ORB [1]_:
   the light/albedo scale no inverse renderer can recover. The true reflectance is rendered the
   same way by our forward model: its score is the ceiling the forward model allows, so that the
   report separates the inverse problem's error from the forward model's.
-* **Albedo.** The diffuse weights against the true albedo over the observed vertices, PSNR
-  after the same per-channel scale.
+* **Albedo.** The diffuse weights against the true albedo, PSNR after the same per-channel
+  scale, two ways: over the observed vertices, each counted once, and, as Stanford-ORB does,
+  in images: both albedos rendered through the held-out cameras (barycentric, as the photos
+  see the surface) and compared inside the object masks, so that a vertex counts by the area
+  it covers.
 * **Lighting.** Per training photo, the angular error of the dominant light direction and the
   scale-invariant error of the irradiance (the map convolved with the clamped cosine), since a
   diffuse object reveals no more of the light than that [2]_.
@@ -544,8 +547,12 @@ def evaluate_scene(
     -------
     dict
         The report: ``test_photos`` (per held-out photo, ``model`` and ``truth``
-        :func:`relit_metrics`), ``relit`` (their summaries: median, mean, worst), ``albedo``
-        (:func:`albedo_psnr` over the observed vertices), ``lights`` (per training photo,
+        :func:`relit_metrics`, and ``albedo_image``: :func:`albedo_psnr` of the albedo
+        rendered through the photo's camera, inside its mask, with its own channel scale),
+        ``relit`` (their summaries: median, mean, worst), ``albedo`` (:func:`albedo_psnr` over
+        the observed vertices, each counted once, and in ``images`` over the held-out photos'
+        pixels pooled, one channel scale for all: Stanford-ORB's image-space measure, which
+        weighs a vertex by the area it covers in those views), ``lights`` (per training photo,
         :func:`light_errors`) and ``light`` (their summaries). Parts that cannot be computed
         (no held-out photos, a mesh other than the synthetic one, no true map) are reported in
         ``skipped``. Infinite and NaN values are written as JSON's ``Infinity`` and ``NaN``.
@@ -559,7 +566,7 @@ def evaluate_scene(
     from relight.mesh import load_mesh
     from relight.model import RelightModel, fill_unobserved
     from relight.raycast import RayCaster
-    from relight.render import render_image
+    from relight.render import rasterize, render_image
     from relight.visibility import Visibility
 
     start = time.perf_counter()
@@ -588,8 +595,10 @@ def evaluate_scene(
     # of the product (relight-render, the re-renders).
     model_weights = fill_unobserved(mesh.faces, model.weights, model.observed)
 
-    # (a) relighting of the held-out photos
+    # (a) relighting of the held-out photos, and (b) their albedo images
     per_test: list[dict[str, Any]] = []
+    albedo_pixels: list[np.ndarray] = []
+    can_compare_albedo = truth_albedo is not None and isinstance(model.basis.lobes[0], Lambert)
     tests = _test_photos(synthetic, manifest)
     if not tests:
         skipped.append("relighting: the scene has no held-out photos (synthetic.n_test_photos)")
@@ -620,6 +629,16 @@ def evaluate_scene(
             row[who] = relit_metrics(image, coverage, photo, mask)
             panels.append(image * np.asarray(row[who]["scale"], dtype=np.float32))
         write_png(figures / f"{Path(view.name).stem}.png", _encode(np.concatenate(panels, 1)))
+        if can_compare_albedo:
+            assert truth_albedo is not None
+            both, cover = rasterize(
+                mesh, view, np.concatenate([model_weights[:, 0, :], truth_albedo], 1), caster
+            )
+            pixels = both[mask & (cover > 0.5)]
+            score = albedo_psnr(pixels[:, :3], pixels[:, 3:], np.ones(len(pixels), bool))
+            score["n_pixels"] = score.pop("n_vertices")
+            row["albedo_image"] = score
+            albedo_pixels.append(pixels)
         row["seconds"] = round(time.perf_counter() - t0, 3)
         per_test.append(row)
         log.info(
@@ -645,6 +664,11 @@ def evaluate_scene(
         skipped.append(f"albedo: the model's first lobe is {model.basis.names[0]}, not Lambert")
     else:
         albedo = albedo_psnr(model.weights[:, 0, :], truth_albedo, model.observed)
+        if albedo_pixels:
+            pooled = np.concatenate(albedo_pixels)
+            images = albedo_psnr(pooled[:, :3], pooled[:, 3:], np.ones(len(pooled), bool))
+            images["n_pixels"] = images.pop("n_vertices")
+            albedo["images"] = images
 
     # (c) the light of every training photo
     lights: list[dict[str, Any]] = []
@@ -677,9 +701,11 @@ def evaluate_scene(
     with atomic_path(evaluation_path) as tmp:
         Path(tmp).write_text(json.dumps(report, indent=2) + "\n")
     log.info(
-        "evaluation: relit PSNR-H median %s, albedo PSNR %s, light direction error median %s",
+        "evaluation: relit PSNR-H median %s, albedo PSNR %s (in images %s), light direction "
+        "error median %s",
         relit.get("model", {}).get("psnr_h", {}).get("median"),
         None if albedo is None else albedo["psnr"],
+        None if albedo is None else albedo.get("images", {}).get("psnr"),
         light["direction_error_deg"]["median"],
     )
     return report

@@ -402,6 +402,14 @@ class TestEvaluateScene:
         assert report["relit"]["model"]["psnr_h"]["worst"] >= 30.0
         assert report["albedo"]["psnr"] == math.inf
         assert report["albedo"]["n_vertices"] == report["n_vertices"]
+        assert report["albedo"]["images"]["psnr"] == math.inf
+        assert report["albedo"]["images"]["n_pixels"] == sum(
+            row["albedo_image"]["n_pixels"] for row in report["test_photos"]
+        )
+        for row in report["test_photos"]:
+            assert row["albedo_image"]["psnr"] == math.inf
+            # the same pixels as the relit comparison
+            assert row["albedo_image"]["n_pixels"] == row["model"]["n_pixels"]
         assert len(report["lights"]) == 6
         assert report["light"]["direction_error_deg"]["worst"] < 3.0  # measured 1.5
         assert report["light"]["irradiance_error"]["worst"] < 1e-6
@@ -429,6 +437,10 @@ class TestEvaluateScene:
             assert bad["truth"]["psnr_h"] == pytest.approx(good["truth"]["psnr_h"])
         assert report["albedo"]["psnr"] < 25.0
         assert report["albedo"]["n_vertices"] < report["n_vertices"]
+        # the flat albedo is wrong in the images too (at every pixel but where the mean is right)
+        assert report["albedo"]["images"]["psnr"] < 25.0
+        for row in report["test_photos"]:
+            assert row["albedo_image"]["psnr"] < 25.0
         assert report["light"]["direction_error_deg"]["median"] > 10.0
         assert report["light"]["irradiance_error"]["median"] > 0.05
 
