@@ -80,7 +80,8 @@ def main() -> None:
     print(f"{time.strftime('%Y-%m-%d')}; workdir {args.workdir}\n")
     header = (
         "| scene | relit PSNR-H fit / truth (median, worst) | relit PSNR-L fit / truth | "
-        "albedo PSNR (all observed; >= 4 samples) | light direction error (median, worst) | "
+        "albedo PSNR (all observed; >= 4 samples; in the held-out images) | "
+        "light direction error (median, worst) | "
         "irradiance error (median) | re-render RMSE sRGB | iterations | relight s | total s |"
     )
     print(header + "\n|" + "---|" * 10)
@@ -94,7 +95,8 @@ def main() -> None:
             f"| {fit['psnr_h']['median']:.2f}, {fit['psnr_h']['worst']:.2f} / "
             f"{truth['psnr_h']['median']:.2f}, {truth['psnr_h']['worst']:.2f} "
             f"| {fit['psnr_l']['median']:.2f} / {truth['psnr_l']['median']:.2f} "
-            f"| {e['albedo']['psnr']:.2f}; {r['albedo_4'][0]:.2f} ({r['albedo_4'][1]} vertices) "
+            f"| {e['albedo']['psnr']:.2f}; {r['albedo_4'][0]:.2f} ({r['albedo_4'][1]} vertices); "
+            f"{e['albedo'].get('images', {}).get('psnr', float('nan')):.2f} "
             f"| {light['direction_error_deg']['median']:.2f}, "
             f"{light['direction_error_deg']['worst']:.2f} "
             f"| {light['irradiance_error']['median']:.3f} "

@@ -33,8 +33,9 @@ samples:
   min_cos_view: 0.1
   # Offset of the camera-occlusion ray origin, fraction of the bounding-box diagonal.
   occlusion_offset: 1.0e-4
-  # Filter footprint relative to the vertex's projected area.
-  footprint_scale: 1.0
+  # Radius of the filter footprint relative to the vertex's area as a disc in its tangent plane
+  # (1: its whole area; 0.5: a quarter, which blurs material edges less; docs/benchmarks.md).
+  footprint_scale: 0.5
   # Vertices projecting closer than this to the border get no sample (pixels).
   border_px: 2.0
   # Footprints less valid than this (overexposed, masked pixels) get zero confidence.

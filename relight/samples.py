@@ -3,10 +3,11 @@
 For a vertex x and a photo with camera centre C, the sample is kept when x projects inside the
 image (``border_px`` away from its edges), faces the camera, and the segment from x to C is not
 blocked by the mesh (embree, origin offset along the normal). Its colour is the photo's linear
-RGB averaged over the vertex's footprint: the vertex's area (one third of its faces' areas,
-scaled by ``footprint_scale``) as a disc in its tangent plane, projected into the image, and
-averaged over the square of the same area around the projection, exactly (summed-area tables),
-never less than one pixel. Pixels outside the photo's validity mask (overexposed, invalid, or
+RGB averaged over the vertex's footprint: the vertex's area (one third of its faces' areas) as
+a disc in its tangent plane, its radius scaled by ``footprint_scale`` (0.5 by default: a
+quarter of the area, so that material edges blur less), projected into the image, and averaged
+over the square of the same area around the projection, exactly (summed-area tables), never
+less than one pixel. Pixels outside the photo's validity mask (overexposed, invalid, or
 outside the user's mask) are left out of that average, and a sample whose footprint is less than
 ``min_valid_fraction`` valid gets zero confidence. Otherwise the confidence is cos(view angle),
 and zero when that is below ``min_cos_view`` (grazing views).
@@ -58,7 +59,7 @@ class SampleOptions:
 
     min_cos_view: float = 0.1
     occlusion_offset: float = 1e-4
-    footprint_scale: float = 1.0
+    footprint_scale: float = 0.5
     border_px: float = 2.0
     min_valid_fraction: float = 0.98
 

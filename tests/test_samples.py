@@ -311,7 +311,7 @@ class TestSamplePhoto:
         assert s.flags.dtype == np.uint8
 
     def test_footprint_by_hand(self, plane):
-        s = _sample(plane, _down_view(), _ramp_image())
+        s = _sample(plane, _down_view(), _ramp_image(), footprint_scale=1.0)
         areas = vertex_areas(plane.vertices, plane.faces)[s.vertex]
         # A disc of radius sqrt(A / pi) in the plane, as the square of the same area: side
         # sqrt(A) in the world. The plane is parallel to the image plane, so a pinhole maps it
@@ -325,6 +325,8 @@ class TestSamplePhoto:
         assert oblique.sum() >= 16
         assert np.all(s.footprint_px >= 1.0)
         twice = _sample(plane, _down_view(), _ramp_image(), footprint_scale=2.0)
+        half = _sample(plane, _down_view(), _ramp_image())  # the default, 0.5
+        np.testing.assert_allclose(half.footprint_px, np.maximum(ref / 2, 1.0), rtol=1e-3)
         np.testing.assert_array_equal(twice.vertex, s.vertex)
         np.testing.assert_allclose(twice.footprint_px, 2 * s.footprint_px, rtol=0.02)
 

@@ -104,8 +104,8 @@ properties:
       footprint_scale:
         type: number
         exclusiveMinimum: 0
-        description: Scale of the filter footprint relative to the vertex's projected area (1 = its area).
-        default: 1.0
+        description: Radius of the filter footprint relative to the vertex's area as a disc in its tangent plane (1 = its whole area, 0.5 = a quarter).
+        default: 0.5
       border_px:
         type: number
         minimum: 0
