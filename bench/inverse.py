@@ -109,6 +109,12 @@ def main() -> None:
         help="comma-separated candidates for hold-out selection ('' for a fixed weight)",
     )
     parser.add_argument("--blend-l1", type=float, default=None)
+    parser.add_argument(
+        "--specular-fraction",
+        type=lambda text: [float(v) for v in text.split(",")],
+        default=None,
+        help="comma-separated specular starts (default: the InverseOptions default)",
+    )
     args = parser.parse_args()
     configure(None)
     rng = np.random.default_rng(0)
@@ -163,6 +169,8 @@ def main() -> None:
         opts.lighting_rows_per_texel = args.rows_per_texel
     if args.material_iterations:
         opts.material_iterations = args.material_iterations
+    if args.specular_fraction is not None:
+        opts = replace(opts, specular_fraction=args.specular_fraction)
     if args.blend_l1 is not None:
         opts.blend_l1 = args.blend_l1
     if args.smoothness is not None:
