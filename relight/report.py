@@ -950,7 +950,10 @@ def _evaluation_section(evaluation: dict[str, Any], figures: Path, size: int) ->
         )
     albedo = evaluation.get("albedo")
     if albedo:
-        out.append(_facts([("albedo PSNR (dB)", albedo.get("psnr"))]))
+        facts = [("albedo PSNR, observed vertices (dB)", albedo.get("psnr"))]
+        if albedo.get("images"):
+            facts.append(("albedo PSNR, held-out images (dB)", albedo["images"].get("psnr")))
+        out.append(_facts(facts))
     tests = evaluation.get("test_photos", [])
     if tests:
         rows = [

@@ -428,6 +428,21 @@ class TestBuildReport:
         for img in relit:
             assert decode_uri(img["src"]).std() > 5.0
 
+    def test_albedo_facts_from_evaluation(self, tiny_report, tiny_run, tmp_path):
+        from relight.report import _evaluation_section
+
+        _, page, _ = tiny_report
+        report = json.loads((tiny_run / "results/tiny/evaluation/evaluation.json").read_text())
+        # the tiny scene has no held-out photos: the albedo per vertex only
+        assert "images" not in report["albedo"]
+        assert "albedo PSNR, observed vertices (dB)" in page
+        assert "held-out images" not in page
+        both = _evaluation_section(
+            {"albedo": {"psnr": 27.53, "images": {"psnr": 33.53}}}, tmp_path, 64
+        )
+        assert "albedo PSNR, observed vertices (dB)</dt><dd>27.53" in both
+        assert "albedo PSNR, held-out images (dB)</dt><dd>33.53" in both
+
     def test_user_probe_and_bad_probe(self, tiny_run, tmp_path):
         inputs = inputs_from_results(tiny_run / "results" / "tiny")
         assert inputs.geometry == "synthetic" and len(inputs.envmaps) == 12
