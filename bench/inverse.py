@@ -1,6 +1,7 @@
 """The inverse renderer at the paper's size: 100K vertices, 13 photos, 6 materials, 7 BRDFs.
 
-Usage: python bench/inverse.py [--materials 6] [--iterations N] [--noise 0.01]
+Usage: python bench/inverse.py [--materials 6] [--iterations N] [--noise 0.01] [--cache DIR]
+       [--specular-fraction 0,0.05] (and the options of --help)
 
 The scene is bench/transport.py's self-occluding torus (100 000 vertices, 13 cameras of
 800 x 600, about 545 000 samples). The basis is Lambert plus the 6 lobes of the largest k-means
