@@ -416,6 +416,13 @@ def albedo_psnr(est: npt.ArrayLike, true: npt.ArrayLike, mask: npt.ArrayLike) ->
     }
 
 
+def _pixel_albedo_psnr(pixels: np.ndarray) -> dict:
+    """:func:`albedo_psnr` of pixels (k, 6): the estimate's 3 channels, then the truth's."""
+    score = albedo_psnr(pixels[:, :3], pixels[:, 3:], np.ones(len(pixels), bool))
+    score["n_pixels"] = score.pop("n_vertices")
+    return score
+
+
 def relit_metrics(
     rendered: npt.ArrayLike,
     coverage: npt.ArrayLike,
@@ -598,7 +605,8 @@ def evaluate_scene(
     # (a) relighting of the held-out photos, and (b) their albedo images
     per_test: list[dict[str, Any]] = []
     albedo_pixels: list[np.ndarray] = []
-    can_compare_albedo = truth_albedo is not None and isinstance(model.basis.lobes[0], Lambert)
+    is_lambert = isinstance(model.basis.lobes[0], Lambert)
+    image_albedo = truth_albedo if is_lambert else None
     tests = _test_photos(synthetic, manifest)
     if not tests:
         skipped.append("relighting: the scene has no held-out photos (synthetic.n_test_photos)")
@@ -629,15 +637,12 @@ def evaluate_scene(
             row[who] = relit_metrics(image, coverage, photo, mask)
             panels.append(image * np.asarray(row[who]["scale"], dtype=np.float32))
         write_png(figures / f"{Path(view.name).stem}.png", _encode(np.concatenate(panels, 1)))
-        if can_compare_albedo:
-            assert truth_albedo is not None
+        if image_albedo is not None:
             both, cover = rasterize(
-                mesh, view, np.concatenate([model_weights[:, 0, :], truth_albedo], 1), caster
+                mesh, view, np.concatenate([model_weights[:, 0, :], image_albedo], 1), caster
             )
             pixels = both[mask & (cover > 0.5)]
-            score = albedo_psnr(pixels[:, :3], pixels[:, 3:], np.ones(len(pixels), bool))
-            score["n_pixels"] = score.pop("n_vertices")
-            row["albedo_image"] = score
+            row["albedo_image"] = _pixel_albedo_psnr(pixels)
             albedo_pixels.append(pixels)
         row["seconds"] = round(time.perf_counter() - t0, 3)
         per_test.append(row)
@@ -660,15 +665,12 @@ def evaluate_scene(
     albedo: dict[str, Any] | None = None
     if truth_albedo is None:
         pass
-    elif not isinstance(model.basis.lobes[0], Lambert):
+    elif not is_lambert:
         skipped.append(f"albedo: the model's first lobe is {model.basis.names[0]}, not Lambert")
     else:
         albedo = albedo_psnr(model.weights[:, 0, :], truth_albedo, model.observed)
         if albedo_pixels:
-            pooled = np.concatenate(albedo_pixels)
-            images = albedo_psnr(pooled[:, :3], pooled[:, 3:], np.ones(len(pooled), bool))
-            images["n_pixels"] = images.pop("n_vertices")
-            albedo["images"] = images
+            albedo["images"] = _pixel_albedo_psnr(np.concatenate(albedo_pixels))
 
     # (c) the light of every training photo
     lights: list[dict[str, Any]] = []
