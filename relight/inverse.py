@@ -289,6 +289,9 @@ class InverseResult:
     lobes_dropped : list of dict
         Each drop of basis BRDFs (``options.drop_lobe_share``): the iteration, the lobe indices
         and their shares of the predicted radiance.
+    lobes_below : ndarray of shape (B,), int
+        For each basis BRDF in use, the iterations in a row its share has stayed under
+        ``options.drop_lobe_share`` (what a resumed fit goes on counting from).
     start : dict
         With several ``options.specular_fraction`` values: each one, its first iteration's
         robust objective and seconds, and the one chosen; empty otherwise.
@@ -309,6 +312,7 @@ class InverseResult:
     gauge: dict[str, Any]
     seconds: dict[str, float]
     lobes_dropped: list[dict[str, Any]] = field(default_factory=list)
+    lobes_below: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.intp))
     start: dict[str, Any] = field(default_factory=dict)
 
 
@@ -409,11 +413,12 @@ def invert(
         a photo has none (its lighting would be undetermined; drop it first).
     """
     opts = InverseOptions() if options is None else options
+    setup = _prepare(transport, samples, opts)
     starts = opts.specular_fraction
     if not isinstance(starts, tuple):
-        return _invert(transport, samples, opts, progress=progress)
+        return _invert(transport, samples, opts, setup, progress=progress)
     probes = [
-        _invert(transport, samples, replace(opts, specular_fraction=f, max_iterations=1))
+        _invert(transport, samples, replace(opts, specular_fraction=f, max_iterations=1), setup)
         for f in starts
     ]
     objectives = [r.history[-1]["objective"] for r in probes]
@@ -428,33 +433,43 @@ def invert(
         "specular_fraction": list(starts),
         "objective": objectives,
         "chosen": starts[best],
-        "seconds": [round(r.seconds["total"], 3) for r in probes],
+        "seconds": [round(r.seconds["total"] - setup.seconds, 3) for r in probes],
     }
     chosen = replace(opts, specular_fraction=starts[best])
     if progress is not None:
         progress(probes[best].history[-1])
+    others = sum(r.seconds["total"] - setup.seconds for k, r in enumerate(probes) if k != best)
     if opts.max_iterations == 1:
-        return replace(probes[best], start=start)
-    result = _invert(transport, samples, chosen, progress=progress, resume=probes[best])
+        result = probes[best]
+    else:
+        result = _invert(transport, samples, chosen, setup, progress=progress, resume=probes[best])
     seconds = dict(result.seconds)
-    seconds["total"] += sum(r.seconds["total"] for k, r in enumerate(probes) if k != best)
+    seconds["total"] += others
     return replace(result, start=start, seconds=seconds)
 
 
-def _invert(
-    transport: Transport,
-    samples: SampleSet,
-    opts: InverseOptions,
-    *,
-    progress: Callable[[dict[str, Any]], None] | None = None,
-    resume: InverseResult | None = None,
-) -> InverseResult:
-    """:func:`invert` from one start; ``resume``: go on from that result's iterations.
+@dataclass(frozen=True, kw_only=True)
+class _Setup:
+    """What every start of :func:`invert` shares: the data, the row subsets, the k-means."""
 
-    Going on takes the result's lights, materials, blending weights, history and gauge; the
-    count of iterations a lobe's share has stayed under ``drop_lobe_share`` starts again, so
-    a lobe that predicts nothing is dropped one iteration later than in an unbroken run.
-    """
+    kappa: Float64Array
+    used: np.ndarray
+    ranges: list[slice]
+    vertex: np.ndarray
+    lambert: Float64Array
+    y: Float64Array
+    y_scale: float
+    subsets: list[np.ndarray]
+    per_photo: list[Transport]
+    light_rows: list[Transport]
+    valid: np.ndarray
+    labels: np.ndarray
+    cluster_colours: Float64Array
+    seconds: float
+
+
+def _prepare(transport: Transport, samples: SampleSet, opts: InverseOptions) -> _Setup:
+    """Check the data, leave out what cannot be fitted, draw the row subsets, run the k-means."""
     t_start = time.perf_counter()
     p_total = samples.vertex.shape[0]
     if transport.n_samples != p_total:
@@ -463,7 +478,6 @@ def _invert(
             "the transport of exactly these samples"
         )
     n = transport.resolution
-    n_b = transport.n_lobes
     n_v = samples.n_vertices
     n_i = samples.n_photos
     kappa = samples.confidence.astype(np.float64)
@@ -483,10 +497,10 @@ def _invert(
     # the data cannot set: y / ~0. Its samples are left out and it counts as unobserved (filled
     # from its neighbours later); kept, such vertices take huge albedos and, through the gauge
     # on the mean albedo, scale every light by as much (tests/test_inverse.py makes six).
-    ones_hat = haar2d(np.ones((1, n, n)))[0]
-    unit_light = np.repeat(ones_hat[:, :, None], 3, axis=2)
+    ones_hat = haar2d(np.ones((1, n, n)))[0].reshape(n * n)
+    response = np.asarray(transport.matrix @ ones_hat).reshape(p_total, transport.n_lobes)
     lambert = np.zeros(n_v)
-    np.maximum.at(lambert, vertex, transport.basis_radiance(unit_light)[:, 0, 0])
+    np.maximum.at(lambert, vertex, response[:, 0])
     seen = np.zeros(n_v, dtype=bool)
     seen[vertex[used]] = True
     floor = opts.min_irradiance * float(np.median(lambert[seen]))
@@ -513,12 +527,12 @@ def _invert(
     y_scale = float(np.median(samples.rgb[used])) or float(np.abs(samples.rgb[used]).max()) or 1.0
     y = np.where(used[:, None], samples.rgb / y_scale, 0.0).astype(np.float64)
     rng = np.random.default_rng(opts.seed)
-    per_photo_all = [transport.subset(sl) for sl in ranges]
+    per_photo = [transport.subset(sl) for sl in ranges]
     limit = math.ceil(opts.lighting_rows_per_texel * n * n)
     subsets = [_lighting_subset(kappa[sl], limit, rng) for sl in ranges]
-    light_rows_all = [
+    light_rows = [
         t if len(sub) == t.n_samples else t.subset(sub)
-        for t, sub in zip(per_photo_all, subsets, strict=True)
+        for t, sub in zip(per_photo, subsets, strict=True)
     ]
     n_rows = np.array([len(sub) for sub in subsets])
     n_avail = np.array([int(np.count_nonzero(kappa[sl] > 0)) for sl in ranges])
@@ -530,6 +544,65 @@ def _invert(
             int(n_avail.sum()),
             opts.lighting_rows_per_texel,
         )
+    # The initialisation (ALGORITHMS.md 5.7): the paper's HSV k-means on per-vertex colours.
+    colours, valid = refl.vertex_mean_colours(vertex, y, kappa, n_v)
+    labels, _, cluster_colours = refl.hsv_kmeans_init(
+        colours, valid, opts.n_materials, seed=opts.seed, chroma_weighted=opts.chroma_weighted
+    )
+    log.info(
+        "inverse: %d samples, %d vertices (%d observed), %d photos, n = %d, %d lobes, "
+        "%d materials from k-means",
+        p_total,
+        n_v,
+        int(valid.sum()),
+        n_i,
+        n,
+        transport.n_lobes,
+        cluster_colours.shape[0],
+    )
+    return _Setup(
+        kappa=kappa,
+        used=used,
+        ranges=ranges,
+        vertex=vertex,
+        lambert=lambert,
+        y=y,
+        y_scale=y_scale,
+        subsets=subsets,
+        per_photo=per_photo,
+        light_rows=light_rows,
+        valid=valid,
+        labels=labels,
+        cluster_colours=cluster_colours,
+        seconds=time.perf_counter() - t_start,
+    )
+
+
+def _invert(
+    transport: Transport,
+    samples: SampleSet,
+    opts: InverseOptions,
+    setup: _Setup,
+    *,
+    progress: Callable[[dict[str, Any]], None] | None = None,
+    resume: InverseResult | None = None,
+) -> InverseResult:
+    """:func:`invert` from one start; ``resume``: go on from that result's iterations.
+
+    Going on takes the result's lights, materials, blending weights, history, gauge, lobes in
+    use and lobe-drop counts, so the iterations that follow are those of an unbroken run.
+    ``setup`` (:func:`_prepare`) is shared by every start; its seconds count in the first
+    start's initialisation only.
+    """
+    t_start = time.perf_counter()
+    p_total = samples.vertex.shape[0]
+    n = transport.resolution
+    n_b = transport.n_lobes
+    n_v = samples.n_vertices
+    n_i = samples.n_photos
+    kappa, used, ranges, vertex = setup.kappa, setup.used, setup.ranges, setup.vertex
+    y, y_scale, subsets = setup.y, setup.y_scale, setup.subsets
+    per_photo_all, light_rows_all = setup.per_photo, setup.light_rows
     # The basis BRDFs in use (options.drop_lobe_share) and the rows of just those.
     active = np.arange(n_b)
     below = np.zeros(n_b, dtype=np.intp)
@@ -540,34 +613,32 @@ def _invert(
 
     # ---- initialisation (ALGORITHMS.md 5.7) ---------------------------------------------
     t0 = time.perf_counter()
-    colours, valid = refl.vertex_mean_colours(vertex, y, kappa, n_v)
-    labels, _, cluster_colours = refl.hsv_kmeans_init(
-        colours, valid, opts.n_materials, seed=opts.seed, chroma_weighted=opts.chroma_weighted
-    )
-    c, beta = refl.initial_materials(
-        labels,
-        cluster_colours,
-        np.pi * lambert,
-        basis_size=n_b,
-        specular_fraction=float(opts.specular_fraction),  # type: ignore[arg-type]
-    )
-    observed = valid.copy()
+    labels = setup.labels
+    observed = setup.valid.copy()
     light = np.zeros((n_i, n, n, 3))
-    if resume is not None:  # the state after resume's iterations (its gauge included)
+    if resume is None:
+        c, beta = refl.initial_materials(
+            labels,
+            setup.cluster_colours,
+            np.pi * setup.lambert,
+            basis_size=n_b,
+            specular_fraction=float(opts.specular_fraction),  # type: ignore[arg-type]
+        )
+    else:  # the state after resume's iterations (its gauge and lobes in use included)
         c, beta, labels = resume.c.copy(), resume.beta.copy(), resume.labels
         light = resume.light / y_scale
+        lobes_dropped = [dict(d) for d in resume.lobes_dropped]
+        gone = {int(b) for d in lobes_dropped for b in d["lobes"]}
+        active = np.array([b for b in range(n_b) if b not in gone], dtype=np.intp)
+        if len(active) < n_b:
+            per_photo = [t.lobes(active) for t in per_photo_all]
+            light_rows = [t.lobes(active) for t in light_rows_all]
+        if resume.lobes_below.shape == (n_b,):
+            below = resume.lobes_below.copy()
     seconds["init"] = time.perf_counter() - t0
-    log.info(
-        "inverse: %d samples, %d vertices (%d observed), %d photos, n = %d, %d lobes, "
-        "%d materials from k-means",
-        p_total,
-        n_v,
-        int(observed.sum()),
-        n_i,
-        n,
-        n_b,
-        c.shape[0],
-    )
+    if resume is None:
+        seconds["init"] += setup.seconds
+        t_start -= setup.seconds
 
     history: list[dict[str, Any]] = []
     diagnostics: list[dict[str, Any]] = [{} for _ in range(n_i)]
@@ -578,7 +649,6 @@ def _invert(
         diagnostics = [dict(d) for d in resume.lighting]
         total_scale = np.array(resume.gauge["light_scale_applied"], dtype=np.float64)
         first_iteration = resume.iterations + 1
-        lobes_dropped = [dict(d) for d in resume.lobes_dropped]
         for key in seconds:
             seconds[key] += resume.seconds.get(key, 0.0)
     weights_pc = np.zeros((p_total, 3))
@@ -844,6 +914,7 @@ def _invert(
         gauge=gauge,
         seconds=seconds,
         lobes_dropped=lobes_dropped,
+        lobes_below=below,
     )
 
 
