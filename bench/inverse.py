@@ -1,7 +1,12 @@
 """The inverse renderer at the paper's size: 100K vertices, 13 photos, 6 materials, 7 BRDFs.
 
 Usage: python bench/inverse.py [--materials 6] [--iterations N] [--noise 0.01] [--cache DIR]
-       [--specular-fraction 0,0.05] (and the options of --help)
+       [--specular-fraction 0,0.05] [--irls-iterations 2] [--reweighted-smoothness first_pass]
+       (and the options of --help)
+
+Every option not given on the command line is the workflow's default, the ``inverse:`` block
+of config/config.yaml (before 2026-12-20 it was ``InverseOptions()``, whose lighting step made
+3 IRLS passes where the workflow makes 2).
 
 The scene is bench/transport.py's self-occluding torus (100 000 vertices, 13 cameras of
 800 x 600, about 545 000 samples). The basis is Lambert plus the 6 lobes of the largest k-means
@@ -30,6 +35,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -39,7 +45,7 @@ from relight import sphere
 from relight.brdf import BRDFBasis, Lambert, Phong, basis_from_merl
 from relight.haar import haar2d
 from relight.imageio import read_photo
-from relight.inverse import InverseOptions, SampleSet, invert, photo_ranges
+from relight.inverse import SampleSet, invert, options_from_config, photo_ranges
 from relight.logs import configure
 from relight.metrics import psnr_hdr
 from relight.synthetic import _rotate_envmap_z, sky_envmap
@@ -110,6 +116,10 @@ def main() -> None:
         help="comma-separated candidates for hold-out selection ('' for a fixed weight)",
     )
     parser.add_argument("--blend-l1", type=float, default=None)
+    parser.add_argument("--irls-iterations", type=int, default=None)
+    parser.add_argument(
+        "--reweighted-smoothness", choices=("first_pass", "each_pass"), default=None
+    )
     parser.add_argument(
         "--specular-fraction",
         type=lambda text: [float(v) for v in text.split(",")],
@@ -163,7 +173,13 @@ def main() -> None:
         n_vertices=mesh.n_vertices,
         n_photos=n_photos,
     )
-    opts = InverseOptions(n_materials=args.materials)
+    # The workflow's defaults (config/config.yaml), which is what a user's run solves with.
+    defaults = yaml.safe_load((ROOT / "config" / "config.yaml").read_text())["inverse"]
+    if args.irls_iterations is not None:
+        defaults["irls_iterations"] = args.irls_iterations
+    if args.reweighted_smoothness is not None:
+        defaults["reweighted_smoothness"] = args.reweighted_smoothness
+    opts = options_from_config(defaults, args.materials)
     if args.iterations:
         opts.max_iterations = args.iterations
     if args.rows_per_texel:

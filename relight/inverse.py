@@ -199,11 +199,12 @@ def options_from_config(inverse: dict[str, Any], n_materials: int) -> InverseOpt
     lighting = LightingOptions(
         smoothness=cfg.pop("smoothness", 1e-3),
         irls=cfg.pop("irls", "l1"),
-        irls_iterations=cfg.pop("irls_iterations", 3),
+        irls_iterations=cfg.pop("irls_iterations", 2),  # the schema's default
         tol=cfg.pop("qp_tol", 1e-10),
         max_iter=cfg.pop("qp_max_iter", 200),
         smoothness_grid=tuple(cfg.pop("smoothness_grid", ())),
         holdout_fraction=cfg.pop("holdout_fraction", 0.2),
+        reweighted_smoothness=cfg.pop("reweighted_smoothness", "first_pass"),
     )
     return InverseOptions(n_materials=n_materials, lighting=lighting, **cfg)
 

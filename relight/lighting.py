@@ -50,6 +50,7 @@ __all__ = [
     "LightingOptions",
     "LightingResult",
     "QPResult",
+    "ReweightedSmoothness",
     "gram",
     "irls_weights",
     "kkt_residual",
@@ -108,6 +109,13 @@ class IRLS(enum.StrEnum):
     L1 = "l1"
     HUBER = "huber"
     NONE = "none"
+
+
+class ReweightedSmoothness(enum.StrEnum):
+    """How the Laplacian weight is set in the reweighted IRLS passes (:class:`LightingOptions`)."""
+
+    FIRST_PASS = "first_pass"
+    EACH_PASS = "each_pass"
 
 
 def _enum_value(enum_type: type[enum.StrEnum], value: Any, name: str) -> Any:
@@ -895,8 +903,9 @@ class LightingOptions:
     Attributes
     ----------
     smoothness : float
-        Relative Laplacian weight: ``lambda = smoothness * max_k H_kk`` of each pass's data
-        Gram (ALGORITHMS.md 5.3; the paper's "about 0.1 % of the max"). ``>= 0``.
+        Relative Laplacian weight: ``lambda = smoothness * max_k H_kk`` of the first pass's
+        data Gram (ALGORITHMS.md 5.3; the paper's "about 0.1 % of the max"), carried to the
+        reweighted passes as ``reweighted_smoothness`` says. ``>= 0``.
     laplacian : LaplacianKind
         ``"membrane"`` or ``"bending"`` (:func:`laplacian`).
     angle_weighted : bool
@@ -924,6 +933,16 @@ class LightingOptions:
         (:func:`solve_lighting`, Notes).
     holdout_fraction : float
         Fraction of the rows of positive confidence held out for the selection, in (0, 0.5].
+    reweighted_smoothness : ReweightedSmoothness
+        How ``lambda`` is set in the reweighted passes (the second on).
+        ``"first_pass"`` (the default): once, from the first pass, as
+        ``lambda_1 * median(omega)`` over the used rows with the first reweighting's
+        ``omega``. Then every reweighted pass minimises the same regularised robust
+        objective, and IRLS descends it. ``"each_pass"``: ``smoothness * max_k H_kk`` of each
+        pass's reweighted Gram, as before 2026-12-20. The largest diagonal entry then belongs
+        to the rows that fit best (smoothed-L1 weights reach ``1 / eps``), so ``lambda`` grew
+        100-400 x from the first pass to the second, and every pass smoothed more
+        (:func:`solve_lighting`, Notes).
     """
 
     smoothness: float = 1e-3
@@ -938,9 +957,13 @@ class LightingOptions:
     chunk: int = 4096
     smoothness_grid: tuple[float, ...] = ()
     holdout_fraction: float = 0.2
+    reweighted_smoothness: ReweightedSmoothness = ReweightedSmoothness.FIRST_PASS
 
     def __post_init__(self) -> None:
         self.laplacian = _enum_value(LaplacianKind, self.laplacian, "laplacian")
+        self.reweighted_smoothness = _enum_value(
+            ReweightedSmoothness, self.reweighted_smoothness, "reweighted_smoothness"
+        )
         grid = self.smoothness_grid
         if isinstance(grid, str) or not isinstance(grid, tuple | list):
             raise ValueError(f"smoothness_grid={grid!r} but expected a sequence of numbers")
@@ -1165,7 +1188,10 @@ def solve_lighting(
     ``irls_iterations`` passes
 
     1. builds ``H_d = A^T diag(kappa omega) A`` and ``g = A^T diag(kappa omega) y`` (:func:`gram`),
-    2. sets ``lambda = smoothness * max_k (H_d)_kk`` and ``H = H_d + lambda Q``,
+    2. sets ``lambda = smoothness * max_k (H_d)_kk`` in the first pass, and in the second
+       ``lambda * median(omega)`` over the used rows, kept for the later passes
+       (``reweighted_smoothness="first_pass"``; ``"each_pass"`` re-measures
+       ``smoothness * max_k (H_d)_kk`` in every pass), and ``H = H_d + lambda Q``,
     3. solves ``min 1/2 x^T H x - g^T x``, ``x >= 0`` warm-started from ``x``
        (:func:`solve_nonneg_qp`, KKT-checked),
     4. updates ``omega`` from ``r = A x - y``: smoothed L1 ``1 / sqrt(r^2 + eps^2)`` with
@@ -1174,6 +1200,15 @@ def solve_lighting(
 
     The returned ``weights`` are step 4's after the last solve, i.e. the outlier decisions under
     the returned lighting, for the material step (ALGORITHMS.md 5.4 (B)).
+
+    With ``"first_pass"`` the reweighted passes are a majorise-minimise sequence for the one
+    objective ``sum kappa rho(r) + lambda / 2 x^T Q x`` (``rho`` the smoothed L1 or Huber
+    loss), so each pass lowers it (tests/test_lighting.py). The median weight turns the
+    first pass's least-squares scale into the robust loss's: for smoothed L1 it is about
+    ``1 / |r|`` of a typical row. Re-measuring ``max_k (H_d)_kk`` in each pass instead lets
+    the few rows that fit best, whose weights reach ``1 / eps``, set ``lambda``: measured on
+    the 100K benchmark's rows, 0.00037 in the first pass and 0.165 in the second, and the
+    prediction error vs the noise-free rows 0.012, 0.033, 0.060, 0.086 after 1, 2, 3, 4 passes.
 
     Setting ``lambda`` relative to the Gram makes it invariant to the scale of the rows, the
     targets and ``omega`` (and hence to the gauge of ALGORITHMS.md 5.8); for ``smoothness > 0``
@@ -1365,7 +1400,10 @@ def solve_lighting(
             max_diag = float(np.diag(h).max())
             seconds["gram"] += time.perf_counter() - t0
         seconds["gram"] += stats.seconds
-        lam = smoothness * max_diag
+        if k == 0 or opts.reweighted_smoothness is ReweightedSmoothness.EACH_PASS:
+            lam = smoothness * max_diag
+        elif k == 1:  # the first reweighting sets lambda for every reweighted pass
+            lam = lam * float(np.median(omega[used]))
         if lam > 0:
             h[q.row, q.col] += lam * q.data
         t0 = time.perf_counter()

@@ -425,6 +425,11 @@ class TestInvert:
         assert opts.n_materials == 4 and opts.max_iterations == 3
         assert opts.lighting.smoothness == 1e-4 and opts.lighting.irls is IRLS.HUBER
         assert opts.lighting.smoothness_grid == ()
+        # The schema's defaults where a key is missing: 2 IRLS passes, lambda from the first.
+        assert opts.lighting.irls_iterations == 2
+        assert opts.lighting.reweighted_smoothness == "first_pass"
+        old = options_from_config({"reweighted_smoothness": "each_pass"}, 2)
+        assert old.lighting.reweighted_smoothness == "each_pass"
         grid = options_from_config({"smoothness_grid": [1e-4, 1e-2], "holdout_fraction": 0.1}, 2)
         assert grid.lighting.smoothness_grid == (1e-2, 1e-4)
         assert grid.lighting.holdout_fraction == 0.1

@@ -249,6 +249,13 @@ properties:
         minimum: 1
         description: Reweighted solves per lighting step.
         default: 2
+      reweighted_smoothness:
+        type: string
+        enum: [first_pass, each_pass]
+        description: >-
+          Laplacian weight of the reweighted passes: set once from the first pass
+          (first_pass), or from each pass's reweighted Gram (each_pass, the old behaviour).
+        default: first_pass
       qp_tol:
         type: number
         exclusiveMinimum: 0
