@@ -341,6 +341,16 @@ def _map_tasks(
             return list(pool.map(fn, tasks))
 
 
+def _map_photos(fn: Callable[[int], None], n_photos: int, workers: int) -> None:
+    """``fn(i)`` for every photo on ``workers`` threads (``fn`` writes its own rows)."""
+    if workers <= 1 or n_photos <= 1:
+        for i in range(n_photos):
+            fn(i)
+        return
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        list(pool.map(fn, range(n_photos)))
+
+
 def _plausible(c: Float64Array, beta: Float64Array, valid: np.ndarray, ratio: float) -> np.ndarray:
     """``valid`` less the vertices whose diffuse albedo exceeds ``ratio`` x the median of valid.
 
@@ -661,9 +671,13 @@ def _invert(
 
     def reweight(w_: Float64Array) -> None:
         """Every sample's confidence times the IRLS weight of its current residual."""
-        for sl in ranges:
+
+        def one(i_: int) -> None:
+            sl = ranges[i_]
             omega, _ = _irls_all(residual(sl, w_), kappa[sl], y[sl], opts.lighting)
             weights_pc[sl] = kappa[sl, None] * omega
+
+        _map_photos(one, n_i, workers)
 
     previous = history[-1]["objective"] if history else math.inf
     converged = False
@@ -735,12 +749,22 @@ def _invert(
         # ---- basis radiance and IRLS weights of every sample ----------------------------
         t0 = time.perf_counter()
         objective = 0.0
-        for i, sl in enumerate(ranges):
-            light_hat = haar2d(light[i].transpose(2, 0, 1)).transpose(1, 2, 0)
-            if len(active) == n_b:
-                a[sl] = per_photo[i].basis_radiance(light_hat)
+
+        def basis_task(
+            i_: int,
+            per_photo_: list[Transport] = per_photo,
+            light_: Float64Array = light,
+            active_: np.ndarray = active,
+            a_: npt.NDArray[np.float32] = a,
+        ) -> None:
+            light_hat = haar2d(light_[i_].transpose(2, 0, 1)).transpose(1, 2, 0)
+            if len(active_) == n_b:
+                a_[ranges[i_]] = per_photo_[i_].basis_radiance(light_hat)
             else:
-                a[sl, active] = per_photo[i].basis_radiance(light_hat)
+                a_[ranges[i_], active_] = per_photo_[i_].basis_radiance(light_hat)
+
+        # One photo per thread: the sparse products release the GIL and write disjoint rows.
+        _map_photos(basis_task, n_i, workers)
         reweight(w)
         step_seconds["basis"] = time.perf_counter() - t0
 
