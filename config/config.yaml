@@ -80,8 +80,8 @@ inverse:
   holdout_fraction: 0.2
   irls: l1
   irls_iterations: 2
-  # Laplacian weight of the reweighted passes: first_pass sets it once, from the first pass;
-  # each_pass re-measures it on each reweighted Gram, which smoothed more with every pass.
+  # Laplacian weight of the reweighted passes: first_pass sets it once, from the first pass
+  # (one objective for IRLS to descend); each_pass re-measures it on each reweighted Gram.
   reweighted_smoothness: first_pass
   qp_tol: 1.0e-10
   qp_max_iter: 200

@@ -935,14 +935,13 @@ class LightingOptions:
         Fraction of the rows of positive confidence held out for the selection, in (0, 0.5].
     reweighted_smoothness : ReweightedSmoothness
         How ``lambda`` is set in the reweighted passes (the second on).
-        ``"first_pass"`` (the default): once, from the first pass, as
-        ``lambda_1 * median(omega)`` over the used rows with the first reweighting's
-        ``omega``. Then every reweighted pass minimises the same regularised robust
-        objective, and IRLS descends it. ``"each_pass"``: ``smoothness * max_k H_kk`` of each
-        pass's reweighted Gram, as before 2026-12-20. The largest diagonal entry then belongs
-        to the rows that fit best (smoothed-L1 weights reach ``1 / eps``), so ``lambda`` grew
-        100-400 x from the first pass to the second, and every pass smoothed more
-        (:func:`solve_lighting`, Notes).
+        ``"first_pass"`` (the default): once, as ``lambda_1 * median(omega)`` over the used
+        rows, with the first pass's ``lambda_1`` and the first reweighting's ``omega``. Every
+        reweighted pass then minimises the same regularised robust objective, and IRLS
+        descends it. ``"each_pass"`` (before 2026-12-20): ``smoothness * max_k H_kk`` of each
+        pass's reweighted Gram, whose largest diagonal entry belongs to the rows that happen
+        to fit best (smoothed-L1 weights reach ``1 / eps``), so ``lambda`` changed from pass to
+        pass (:func:`solve_lighting`, Notes).
     """
 
     smoothness: float = 1e-3
@@ -1205,10 +1204,20 @@ def solve_lighting(
     objective ``sum kappa rho(r) + lambda / 2 x^T Q x`` (``rho`` the smoothed L1 or Huber
     loss), so each pass lowers it (tests/test_lighting.py). The median weight turns the
     first pass's least-squares scale into the robust loss's: for smoothed L1 it is about
-    ``1 / |r|`` of a typical row. Re-measuring ``max_k (H_d)_kk`` in each pass instead lets
-    the few rows that fit best, whose weights reach ``1 / eps``, set ``lambda``: measured on
-    the 100K benchmark's rows, 0.00037 in the first pass and 0.165 in the second, and the
-    prediction error vs the noise-free rows 0.012, 0.033, 0.060, 0.086 after 1, 2, 3, 4 passes.
+    ``1 / |r|`` of a typical row. ``"each_pass"`` lets the few rows that fit best, whose
+    weights reach ``1 / eps``, set ``lambda`` anew in each pass. Measured on three photos of
+    the 100K benchmark (bench/inverse.py; 8192 rows, one channel, the true reflectance, 1 %
+    noise), the second pass's ``lambda`` is 0.051, 0.325 and 0.323 with ``"first_pass"``
+    against 0.165, 0.326 and 0.684, and the prediction error against the noise-free rows
+    after two passes 0.020, 0.036 and 1.73 against 0.033, 0.036 and 1.81.
+
+    Each reweighted pass moves the fit towards the smoothed-L1 solution, which on such
+    Gaussian-noise rows predicts worse than least squares whatever the rule: 0.011 after the
+    first pass, 0.036, 0.070 and 0.090 after 2, 3 and 4 on the second photo; 0.19 and 1.73
+    after 1 and 2 on the third, whose light has a sharp peak that the quadratic smoothness
+    flattens once the data term grows only linearly. The robust loss is there for outliers
+    (5 % of the rows x3: prediction error 0.10 with ``"none"``, 0.012 with ``"l1"``, below),
+    and the workflow makes 2 passes.
 
     Setting ``lambda`` relative to the Gram makes it invariant to the scale of the rows, the
     targets and ``omega`` (and hence to the gauge of ALGORITHMS.md 5.8); for ``smoothness > 0``
