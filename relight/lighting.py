@@ -1214,8 +1214,9 @@ def solve_lighting(
     Each reweighted pass moves the fit towards the smoothed-L1 solution, which on such
     Gaussian-noise rows predicts worse than least squares whatever the rule: 0.011 after the
     first pass, 0.036, 0.070 and 0.090 after 2, 3 and 4 on the second photo; 0.19 and 1.73
-    after 1 and 2 on the third, whose light has a sharp peak that the quadratic smoothness
-    flattens once the data term grows only linearly. The robust loss is there for outliers
+    after 1 and 2 on the third. The likely reason (not checked on the maps): the data term
+    then grows only linearly with the residual while the smoothness term grows quadratically,
+    so a sharp peak of the light is flattened. The robust loss is there for outliers
     (5 % of the rows x3: prediction error 0.10 with ``"none"``, 0.012 with ``"l1"``, below),
     and the workflow makes 2 passes.
 
