@@ -31,11 +31,11 @@ import logging
 import math
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -66,6 +66,7 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 Float64Array = npt.NDArray[np.float64]
+_R = TypeVar("_R")
 
 
 @dataclass(kw_only=True)
@@ -323,32 +324,22 @@ def photo_ranges(photo: np.ndarray, n_photos: int) -> list[slice]:
     return [slice(int(bounds[i]), int(bounds[i + 1])) for i in range(n_photos)]
 
 
-def _map_tasks(
-    fn: Callable[[Any], LightingResult], tasks: list[Any], workers: int
-) -> list[LightingResult]:
+def _map_tasks(fn: Callable[[Any], _R], tasks: Sequence[Any], workers: int) -> list[_R]:
     """``[fn(t) for t in tasks]`` on ``workers`` threads, each with single-threaded BLAS.
 
-    The lighting solves are independent (each photo and channel warm-starts from its own
-    previous map), so the result does not depend on ``workers``. One BLAS thread per solve
-    and one solve per core beats two BLAS threads per solve: the 1024 x 1024 Cholesky
-    factorisations of the QP scale poorly across threads and stall badly when the cores are
-    shared (measured: 0.3 s on one thread against 1.7-8.6 s on two, on a loaded machine).
+    Used for independent per-photo work: the lighting solves (each photo and channel
+    warm-starts from its own previous map), the basis radiances and the reweighting (each
+    photo writes its own rows; scipy's sparse products release the GIL). So the result does
+    not depend on ``workers``. One BLAS thread per solve and one solve per core beats two BLAS
+    threads per solve: the 1024 x 1024 Cholesky factorisations of the QP scale poorly across
+    threads and stall badly when the cores are shared (measured: 0.3 s on one thread against
+    1.7-8.6 s on two, on a loaded machine).
     """
     with threadpool_limits(limits=1, user_api="blas"):
         if workers <= 1 or len(tasks) <= 1:
             return [fn(t) for t in tasks]
         with ThreadPoolExecutor(max_workers=workers) as pool:
             return list(pool.map(fn, tasks))
-
-
-def _map_photos(fn: Callable[[int], None], n_photos: int, workers: int) -> None:
-    """``fn(i)`` for every photo on ``workers`` threads (``fn`` writes its own rows)."""
-    if workers <= 1 or n_photos <= 1:
-        for i in range(n_photos):
-            fn(i)
-        return
-    with ThreadPoolExecutor(max_workers=workers) as pool:
-        list(pool.map(fn, range(n_photos)))
 
 
 def _plausible(c: Float64Array, beta: Float64Array, valid: np.ndarray, ratio: float) -> np.ndarray:
@@ -427,7 +418,8 @@ def invert(
     setup = _prepare(transport, samples, opts)
     starts = opts.specular_fraction
     if not isinstance(starts, tuple):
-        return _invert(transport, samples, opts, setup, progress=progress)
+        result = _invert(transport, samples, opts, setup, progress=progress)
+        return _with_setup_seconds(result, setup)
     probes = [
         _invert(transport, samples, replace(opts, specular_fraction=f, max_iterations=1), setup)
         for f in starts
@@ -444,19 +436,28 @@ def invert(
         "specular_fraction": list(starts),
         "objective": objectives,
         "chosen": starts[best],
-        "seconds": [round(r.seconds["total"] - setup.seconds, 3) for r in probes],
+        "seconds": [round(r.seconds["total"], 3) for r in probes],
     }
     chosen = replace(opts, specular_fraction=starts[best])
     if progress is not None:
         progress(probes[best].history[-1])
-    others = sum(r.seconds["total"] - setup.seconds for k, r in enumerate(probes) if k != best)
+    others = sum(r.seconds["total"] for k, r in enumerate(probes) if k != best)
     if opts.max_iterations == 1:
         result = probes[best]
     else:
         result = _invert(transport, samples, chosen, setup, progress=progress, resume=probes[best])
+    result = _with_setup_seconds(result, setup)
     seconds = dict(result.seconds)
     seconds["total"] += others
     return replace(result, start=start, seconds=seconds)
+
+
+def _with_setup_seconds(result: InverseResult, setup: _Setup) -> InverseResult:
+    """The set-up's seconds added, once, to ``init`` and ``total``."""
+    seconds = dict(result.seconds)
+    seconds["init"] += setup.seconds
+    seconds["total"] += setup.seconds
+    return replace(result, seconds=seconds)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -602,8 +603,8 @@ def _invert(
 
     Going on takes the result's lights, materials, blending weights, history, gauge, lobes in
     use and lobe-drop counts, so the iterations that follow are those of an unbroken run.
-    ``setup`` (:func:`_prepare`) is shared by every start; its seconds count in the first
-    start's initialisation only.
+    ``setup`` (:func:`_prepare`) is shared by every start; its seconds are not counted here
+    (:func:`invert` adds them once).
     """
     t_start = time.perf_counter()
     p_total = samples.vertex.shape[0]
@@ -647,9 +648,6 @@ def _invert(
         if resume.lobes_below.shape == (n_b,):
             below = resume.lobes_below.copy()
     seconds["init"] = time.perf_counter() - t0
-    if resume is None:
-        seconds["init"] += setup.seconds
-        t_start -= setup.seconds
 
     history: list[dict[str, Any]] = []
     diagnostics: list[dict[str, Any]] = [{} for _ in range(n_i)]
@@ -677,7 +675,7 @@ def _invert(
             omega, _ = _irls_all(residual(sl, w_), kappa[sl], y[sl], opts.lighting)
             weights_pc[sl] = kappa[sl, None] * omega
 
-        _map_photos(one, n_i, workers)
+        _map_tasks(one, range(n_i), workers)
 
     previous = history[-1]["objective"] if history else math.inf
     converged = False
@@ -764,7 +762,7 @@ def _invert(
                 a_[ranges[i_], active_] = per_photo_[i_].basis_radiance(light_hat)
 
         # One photo per thread: the sparse products release the GIL and write disjoint rows.
-        _map_photos(basis_task, n_i, workers)
+        _map_tasks(basis_task, range(n_i), workers)
         reweight(w)
         step_seconds["basis"] = time.perf_counter() - t0
 
