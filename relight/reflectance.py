@@ -43,6 +43,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from relight.threads import map_threads
+
 __all__ = [
     "BlendMethod",
     "BlendResult",
@@ -71,6 +73,8 @@ BoolArray = npt.NDArray[np.bool_]
 # should hold many rows per vertex) and per sub-block of the row products (cache-sized).
 _BLOCK_ROWS = 1 << 19
 _SUB_ROWS = 1 << 14
+# Fewest vertices per thread in the batched B1 solve (smaller batches are solved in one).
+_MIN_PART_VERTICES = 4096
 # Rows per chunk of the material Gram (C.T @ C on the scaled chunk) and of predict().
 _CHUNK_ROWS = 1 << 15
 # Most unknowns the active-set enumeration accepts (2^M - 1 faces per problem).
@@ -915,29 +919,44 @@ class BlendResult:
 
 
 def _blending_gram(
-    a: FloatArray, y: FloatArray, w: FloatArray, vertex: IntArray, c: Float64Array, n_v: int
+    a: FloatArray,
+    y: FloatArray,
+    w: FloatArray,
+    vertex: IntArray,
+    c: Float64Array,
+    n_v: int,
+    workers: int = 1,
 ) -> tuple[Float64Array, Float64Array, Float64Array]:
-    """Per-vertex ``G_x`` (V, M, M), ``h_x`` (V, M) and the count of weighted rows (V,)."""
+    """Per-vertex ``G_x`` (V, M, M), ``h_x`` (V, M) and the count of weighted rows (V,).
+
+    The per-row products of each block's sub-blocks run on ``workers`` threads (each writes
+    its own columns of ``q``); the per-vertex sums stay serial, so the result does not depend
+    on ``workers``.
+    """
     n_rows, n_m = a.shape[0], c.shape[0]
     iu, ju = np.triu_indices(n_m)
     n_q = iu.size + n_m
     acc = np.zeros((n_q, n_v))
     cm = np.ascontiguousarray(c.transpose(2, 0, 1))  # (3, M, B)
     q = np.empty((n_q, min(_BLOCK_ROWS, max(n_rows, 1))))
+
+    def products(bounds: tuple[int, int, int]) -> None:
+        b0, s0, s1 = bounds
+        o0, o1 = s0 - b0, s1 - b0
+        at = np.ascontiguousarray(a[s0:s1].transpose(2, 1, 0), dtype=np.float64)  # (3,B,n)
+        rows = np.matmul(cm, at)  # (3, M, n): M_x[(p, c), m]
+        wt = np.ascontiguousarray(np.broadcast_to(w[s0:s1], (s1 - s0, 3)).T, np.float64)
+        wrows = rows * wt[:, None, :]
+        for k in range(iu.size):
+            np.einsum("cp,cp->p", wrows[:, iu[k]], rows[:, ju[k]], out=q[k, o0:o1])
+        yt = np.ascontiguousarray(y[s0:s1].T, dtype=np.float64)
+        for k in range(n_m):
+            np.einsum("cp,cp->p", wrows[:, k], yt, out=q[iu.size + k, o0:o1])
+
     for b0 in range(0, n_rows, _BLOCK_ROWS):
         b1 = min(n_rows, b0 + _BLOCK_ROWS)
-        for s0 in range(b0, b1, _SUB_ROWS):
-            s1 = min(b1, s0 + _SUB_ROWS)
-            o0, o1 = s0 - b0, s1 - b0
-            at = np.ascontiguousarray(a[s0:s1].transpose(2, 1, 0), dtype=np.float64)  # (3,B,n)
-            rows = np.matmul(cm, at)  # (3, M, n): M_x[(p, c), m]
-            wt = np.ascontiguousarray(np.broadcast_to(w[s0:s1], (s1 - s0, 3)).T, np.float64)
-            wrows = rows * wt[:, None, :]
-            for k in range(iu.size):
-                np.einsum("cp,cp->p", wrows[:, iu[k]], rows[:, ju[k]], out=q[k, o0:o1])
-            yt = np.ascontiguousarray(y[s0:s1].T, dtype=np.float64)
-            for k in range(n_m):
-                np.einsum("cp,cp->p", wrows[:, k], yt, out=q[iu.size + k, o0:o1])
+        subs = [(b0, s0, min(b1, s0 + _SUB_ROWS)) for s0 in range(b0, b1, _SUB_ROWS)]
+        map_threads(products, subs, workers)
         v = vertex[b0:b1]
         for k in range(n_q):
             acc[k] += np.bincount(v, weights=q[k, : b1 - b0], minlength=n_v)
@@ -1004,6 +1023,7 @@ def solve_blending(
     beta0: npt.ArrayLike | None = None,
     sweeps: int | None = None,
     tol: float = 1e-12,
+    workers: int = 1,
 ) -> BlendResult:
     """Step B1: per-vertex blending weights for fixed materials, all vertices at once.
 
@@ -1031,6 +1051,10 @@ def solve_blending(
         Iteration cap of the solver (:func:`nnls_gram`'s ``max_iter``).
     tol : float, default 1e-12
         Solver tolerance (:func:`nnls_gram`).
+    workers : int, default 1
+        Threads for the Grams' per-row products and for the solves (the valid vertices in
+        ``workers`` parts of at least 4096). The per-vertex problems are independent, so the
+        result does not depend on ``workers``.
 
     Returns
     -------
@@ -1080,7 +1104,7 @@ def solve_blending(
             raise ValueError(f"beta0.shape={x0.shape} but expected ({n_v}, {n_m})")
 
     t0 = time.perf_counter()
-    g, h, counts = _blending_gram(a_, y_, w_, v_, c_, n_v)
+    g, h, counts = _blending_gram(a_, y_, w_, v_, c_, n_v, workers)
     t1 = time.perf_counter()
     trace = np.einsum("vii->v", g)
     valid = (counts > 0) & (trace > 0)
@@ -1091,15 +1115,23 @@ def solve_blending(
     idx = np.flatnonzero(valid)
     if idx.size and n_m:
         lam = lam_rel * float(np.median(trace[idx] / n_m))
-        bx, kx, iterations = nnls_gram(
-            g[idx],
-            h[idx] - lam,
-            method=meth,
-            x0=None if x0 is None else x0[idx],
-            tol=tol,
-            max_iter=sweeps,
-        )
-        beta[idx], kkt[idx] = bx, kx
+
+        def solve_part(part: IntArray) -> tuple[Float64Array, Float64Array, int]:
+            return nnls_gram(
+                g[part],
+                h[part] - lam,
+                method=meth,
+                x0=None if x0 is None else x0[part],
+                tol=tol,
+                max_iter=sweeps,
+            )
+
+        # Independent problems: a part's answers do not depend on the others in the batch.
+        n_parts = max(1, min(workers, idx.size // _MIN_PART_VERTICES))
+        parts = np.array_split(idx, n_parts)
+        for part, (bx, kx, it) in zip(parts, map_threads(solve_part, parts, workers), strict=True):
+            beta[part], kkt[part] = bx, kx
+            iterations = max(iterations, it)
     t2 = time.perf_counter()
     return BlendResult(
         beta=beta,
@@ -1125,6 +1157,7 @@ def solve_materials(
     *,
     n_materials: int | None = None,
     tol: float = 1e-12,
+    workers: int = 1,
 ) -> tuple[Float64Array, Float64Array]:
     """Step B2: the material coefficients for fixed blending weights, one NNLS per channel.
 
@@ -1144,6 +1177,9 @@ def solve_materials(
         ``M``, checked against ``beta`` when given.
     tol : float, default 1e-12
         Tolerance of the active-set solver (:func:`nnls_gram`).
+    workers : int, default 1
+        Threads for the chunks' Grams; they are summed in chunk order, so the result does not
+        depend on ``workers``.
 
     Returns
     -------
@@ -1181,18 +1217,30 @@ def solve_materials(
     a_, y_, w_, v_ = _check_rows(a_, y, weights, vertex, n_v)
     n_rows, n_b = a_.shape[0], a_.shape[1]
     n_u = n_m * n_b
-    hess = np.zeros((3, n_u, n_u))
-    grad = np.zeros((3, n_u))
-    for s0 in range(0, n_rows, _CHUNK_ROWS):
+
+    def chunk_gram(s0: int) -> tuple[Float64Array, Float64Array]:
         s1 = min(n_rows, s0 + _CHUNK_ROWS)
         bv = b_[v_[s0:s1]]  # (n, M)
         sw = np.sqrt(np.broadcast_to(w_[s0:s1], (s1 - s0, 3)).astype(np.float64))
         ach = a_[s0:s1].astype(np.float64, copy=False)
+        h_k = np.empty((3, n_u, n_u))
+        g_k = np.empty((3, n_u))
         for ch in range(3):
             x = (bv[:, :, None] * ach[:, None, :, ch]).reshape(s1 - s0, n_u)
             cx = x * sw[:, ch, None]
-            hess[ch] += cx.T @ cx
-            grad[ch] += cx.T @ (sw[:, ch] * y_[s0:s1, ch])
+            h_k[ch] = cx.T @ cx
+            g_k[ch] = cx.T @ (sw[:, ch] * y_[s0:s1, ch])
+        return h_k, g_k
+
+    hess = np.zeros((3, n_u, n_u))
+    grad = np.zeros((3, n_u))
+    starts = range(0, n_rows, _CHUNK_ROWS)
+    step = 2 * max(workers, 1)  # chunks in flight at once
+    for b0 in range(0, len(starts), step):
+        # Summed in chunk order: the serial sum, bit for bit, whatever ``workers`` is.
+        for h_k, g_k in map_threads(chunk_gram, starts[b0 : b0 + step], workers):
+            hess += h_k
+            grad += g_k
     coef, kkt, _ = nnls_gram(hess, grad, tol=tol)
     return np.ascontiguousarray(coef.reshape(3, n_m, n_b).transpose(1, 2, 0)), kkt
 

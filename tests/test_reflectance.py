@@ -558,6 +558,42 @@ class TestSolveMaterials:
             rf.solve_materials(*args, beta)
 
 
+class TestThreads:
+    """``workers`` in B1 and B2: the same answer, bit for bit, on one thread or two."""
+
+    @pytest.fixture(scope="class")
+    @staticmethod
+    def large():
+        """10 000 vertices x 8 samples (80 000 rows: several sub-blocks, chunks and parts)."""
+        rng = np.random.default_rng(14)
+        n_v, n_m, n_b = 10_000, 4, 3
+        c = rng.uniform(0.05, 1.0, (n_m, n_b, 3))
+        beta = sparse_beta(rng, n_v, n_m, 2)
+        vertex, a, weights = sample_rows(rng, n_v, 8, n_b, dtype=np.float32)
+        y = rf.predict(a, vertex, rf.vertex_weights(beta, c))
+        y = y * rng.uniform(0.8, 1.2, y.shape)  # inconsistent data: bounds become active
+        return {"c": c, "beta": beta, "vertex": vertex, "a": a, "weights": weights, "y": y}
+
+    def test_blending_does_not_depend_on_workers(self, large):
+        p = large
+        args = (p["a"], p["y"], p["weights"], p["vertex"], p["c"], 10_000)
+        one = rf.solve_blending(*args, l1=1e-3, workers=1)
+        two = rf.solve_blending(*args, l1=1e-3, workers=2)
+        assert one.valid.all() and np.count_nonzero(one.beta == 0) > 1000
+        np.testing.assert_array_equal(one.beta, two.beta)
+        np.testing.assert_array_equal(one.kkt, two.kkt)
+        assert one.iterations == two.iterations and one.l1_absolute == two.l1_absolute
+
+    def test_materials_do_not_depend_on_workers(self, large):
+        p = large
+        args = (p["a"], p["y"], p["weights"], p["vertex"], p["beta"])
+        one, kkt_one = rf.solve_materials(*args, workers=1)
+        two, kkt_two = rf.solve_materials(*args, workers=2)
+        np.testing.assert_array_equal(one, two)
+        np.testing.assert_array_equal(kkt_one, kkt_two)
+        assert kkt_one.max() < 1e-8
+
+
 # --------------------------------------------------------------------------------------------
 # B3 and helpers
 # --------------------------------------------------------------------------------------------
