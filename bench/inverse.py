@@ -2,6 +2,7 @@
 
 Usage: python bench/inverse.py [--materials 6] [--iterations N] [--noise 0.01] [--cache DIR]
        [--specular-fraction 0,0.05] [--irls-iterations 2] [--reweighted-smoothness first_pass]
+       [--gram-precision float32] [--threads N]
        (and the options of --help)
 
 Every option not given on the command line is the workflow's default, the ``inverse:`` block
@@ -120,6 +121,8 @@ def main() -> None:
     parser.add_argument(
         "--reweighted-smoothness", choices=("first_pass", "each_pass"), default=None
     )
+    parser.add_argument("--gram-precision", choices=("float32", "float64"), default=None)
+    parser.add_argument("--threads", type=int, default=None, help="default: every core")
     parser.add_argument(
         "--specular-fraction",
         type=lambda text: [float(v) for v in text.split(",")],
@@ -179,6 +182,10 @@ def main() -> None:
         defaults["irls_iterations"] = args.irls_iterations
     if args.reweighted_smoothness is not None:
         defaults["reweighted_smoothness"] = args.reweighted_smoothness
+    if args.gram_precision is not None:
+        defaults["gram_precision"] = args.gram_precision
+    if args.threads is not None:
+        defaults["threads"] = args.threads
     opts = options_from_config(defaults, args.materials)
     if args.iterations:
         opts.max_iterations = args.iterations

@@ -32,14 +32,12 @@ import math
 import os
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
 import numpy.typing as npt
-from threadpoolctl import threadpool_limits
 
 from relight import reflectance as refl
 from relight.brdf import BRDFBasis
@@ -51,6 +49,7 @@ from relight.lighting import (
     robust_loss,
     solve_lighting,
 )
+from relight.threads import map_threads
 from relight.transport import Transport
 
 __all__ = [
@@ -206,6 +205,7 @@ def options_from_config(inverse: dict[str, Any], n_materials: int) -> InverseOpt
         smoothness_grid=tuple(cfg.pop("smoothness_grid", ())),
         holdout_fraction=cfg.pop("holdout_fraction", 0.2),
         reweighted_smoothness=cfg.pop("reweighted_smoothness", "first_pass"),
+        gram_precision=cfg.pop("gram_precision", "float32"),
     )
     return InverseOptions(n_materials=n_materials, lighting=lighting, **cfg)
 
@@ -325,21 +325,13 @@ def photo_ranges(photo: np.ndarray, n_photos: int) -> list[slice]:
 
 
 def _map_tasks(fn: Callable[[Any], _R], tasks: Sequence[Any], workers: int) -> list[_R]:
-    """``[fn(t) for t in tasks]`` on ``workers`` threads, each with single-threaded BLAS.
+    """:func:`relight.threads.map_threads`, for independent per-photo work.
 
-    Used for independent per-photo work: the lighting solves (each photo and channel
-    warm-starts from its own previous map), the basis radiances and the reweighting (each
-    photo writes its own rows; scipy's sparse products release the GIL). So the result does
-    not depend on ``workers``. One BLAS thread per solve and one solve per core beats two BLAS
-    threads per solve: the 1024 x 1024 Cholesky factorisations of the QP scale poorly across
-    threads and stall badly when the cores are shared (measured: 0.3 s on one thread against
-    1.7-8.6 s on two, on a loaded machine).
+    Used for the lighting solves (each photo and channel warm-starts from its own previous
+    map), the basis radiances and the reweighting (each photo writes its own rows; scipy's
+    sparse products release the GIL). So the result does not depend on ``workers``.
     """
-    with threadpool_limits(limits=1, user_api="blas"):
-        if workers <= 1 or len(tasks) <= 1:
-            return [fn(t) for t in tasks]
-        with ThreadPoolExecutor(max_workers=workers) as pool:
-            return list(pool.map(fn, tasks))
+    return map_threads(fn, tasks, workers)
 
 
 def _plausible(c: Float64Array, beta: Float64Array, valid: np.ndarray, ratio: float) -> np.ndarray:
@@ -740,6 +732,7 @@ def _invert(
                 "lambda": [r.lambda_ for r in results],
                 "smoothness": [r.smoothness for r in results],
                 "qp_iterations": [list(r.iterations) for r in results],
+                "gram_refits": [r.gram_refits for r in results],
                 "residual_rms": [r.residual_rms * y_scale for r in results],
             }
         step_seconds["lighting"] = time.perf_counter() - t0
@@ -775,12 +768,14 @@ def _invert(
                 step_seconds["basis"] += time.perf_counter() - t0
             t0 = time.perf_counter()
             blend = refl.solve_blending(
-                a, y, weights_pc, vertex, c, n_v, l1=opts.blend_l1, beta0=beta
+                a, y, weights_pc, vertex, c, n_v, l1=opts.blend_l1, beta0=beta, workers=workers
             )
             beta = blend.beta
             step_seconds["blending"] += time.perf_counter() - t0
             t0 = time.perf_counter()
-            c, _ = refl.solve_materials(a, y, weights_pc, vertex, beta, n_materials=c.shape[0])
+            c, _ = refl.solve_materials(
+                a, y, weights_pc, vertex, beta, n_materials=c.shape[0], workers=workers
+            )
             if len(active) < n_b:  # dropped lobes have zero columns: keep them at 0
                 c[:, np.setdiff1d(np.arange(n_b), active)] = 0.0
             c, beta, scale = refl.fix_gauge(

@@ -20,10 +20,12 @@ octahedral border wrap and ``lambda = smoothness * max_k H_kk`` relative to the 
   memory at once. Haar-domain rows must be taken back to the pixel domain first
   (``relight.haar``): positivity is a simple bound only on pixel unknowns (ALGORITHMS.md 5.5).
 * **Numerics.** The Gram is accumulated in float64 by streaming chunks (``C.T @ C`` on the
-  scaled chunk, which numpy hands to BLAS SYRK); the non-negative QP is solved exactly in Gram
-  form by an active-set method (block principal pivoting) with Cholesky factors of the free
-  block, Jacobi scaling and warm starts. Every solve is checked against the KKT conditions
-  and fails loudly (ALGORITHMS.md 8.4).
+  scaled chunk, which numpy hands to BLAS SYRK; with ``gram_precision="float32"`` each
+  chunk's product is made in float32 and the last pass's map is then checked against the
+  exact float64 objective, see :class:`LightingOptions`); the non-negative QP is solved
+  exactly in Gram form by an active-set method (block principal pivoting) with Cholesky
+  factors of the free block, Jacobi scaling and warm starts. Every solve is checked against
+  the KKT conditions and fails loudly (ALGORITHMS.md 8.4).
 """
 
 from __future__ import annotations
@@ -85,6 +87,10 @@ _MAD_TO_SIGMA = 1.4826
 # fixed smoothness is used.
 _HOLDOUT_SEED = 20090620
 _MIN_HOLDOUT_ROWS = 32
+# Mixed precision (LightingOptions.gram_precision="float32"): the largest KKT residual of the
+# last pass's map against the exact float64 objective before that pass is solved again with a
+# float64 Gram. Measured 1.5e-7 to 3.1e-7 on the 100K benchmark's rows at smoothness 1e-3.
+_MIXED_KKT_TOL = 1e-5
 
 
 class LaplacianKind(enum.StrEnum):
@@ -116,6 +122,13 @@ class ReweightedSmoothness(enum.StrEnum):
 
     FIRST_PASS = "first_pass"
     EACH_PASS = "each_pass"
+
+
+class GramPrecision(enum.StrEnum):
+    """Arithmetic of the data Gram's products in :func:`solve_lighting` (LightingOptions)."""
+
+    FLOAT64 = "float64"
+    FLOAT32 = "float32"
 
 
 def _enum_value(enum_type: type[enum.StrEnum], value: Any, name: str) -> Any:
@@ -432,13 +445,21 @@ ChunkWeights: TypeAlias = "Callable[[slice, FloatArray], Float64Array]"
 
 
 def _gram(
-    source: _RowSource, y: Float64Array, w: Float64Array | ChunkWeights, chunk: int
+    source: _RowSource,
+    y: Float64Array,
+    w: Float64Array | ChunkWeights,
+    chunk: int,
+    single: bool = False,
 ) -> tuple[Float64Array, Float64Array, GramStats]:
     """Streamed ``A^T W A`` and ``A^T W y``.
 
     ``w`` is the weight vector, or a callable ``w(rows_slice, block)`` returning the weights of
     one block, given as float64 (used to fuse an IRLS reweighting into the pass that reads the
     rows anyway); the caller then checks the targets.
+
+    ``single``: each chunk's products are made in float32 (BLAS SSYRK, 1.7-2.3 x faster than
+    DSYRK on one core) and summed in float64; a chunk whose float32 products overflow is
+    made in float64 instead. The caller checks the solution against the exact objective.
     """
     t0 = time.perf_counter()
     m = y.shape[0]
@@ -453,6 +474,7 @@ def _gram(
     h: Float64Array | None = None
     g: Float64Array | None = None
     buf: Float64Array | None = None
+    buf32: npt.NDArray[np.float32] | None = None
     start = 0
     bad_rows = 0
     n_used = 0
@@ -469,6 +491,8 @@ def _gram(
             h = np.zeros((n_cols, n_cols))
             g = np.zeros(n_cols)
             buf = np.empty((chunk, n_cols))
+            if single:
+                buf32 = np.empty((chunk, n_cols), dtype=np.float32)
         sl = slice(start, start + k)
         start += k
         dense: FloatArray
@@ -488,6 +512,18 @@ def _gram(
         kk = dense.shape[0]
         n_used += kk
         sw = np.sqrt(wk)
+        if buf32 is not None and not bad_rows:
+            scaled32 = buf32[:kk]
+            with np.errstate(over="ignore", invalid="ignore"):
+                np.multiply(dense, sw.astype(np.float32)[:, None], out=scaled32, casting="unsafe")
+                h_k = scaled32.T @ scaled32  # same buffer on both sides: BLAS SSYRK
+                g_k = scaled32.T @ (sw * yk).astype(np.float32)
+            if np.isfinite(h_k).all() and np.isfinite(g_k).all():
+                h += h_k
+                g += g_k
+                weighted_sum_sq += float(np.sum(wk * yk * yk))
+                continue
+            # NaN/Inf rows (counted below) or a float32 overflow: this chunk in float64.
         scaled = buf[:kk]
         with np.errstate(over="ignore", invalid="ignore"):
             np.multiply(dense, sw[:, None], out=scaled)
@@ -522,23 +558,66 @@ def _gram(
     return h, g, stats
 
 
+def _check_reread_chunk(shape: tuple[int, ...], start: int, m: int, n_cols: int) -> None:
+    """A chunk read again must fit the ``(m, n_cols)`` rows that the first read found."""
+    if start + shape[0] > m or shape[1] != n_cols:
+        raise ValueError(
+            f"row chunk of shape {shape} at row {start} but expected (m_c, {n_cols}) and {m} "
+            "rows in all: the rows changed between passes"
+        )
+
+
 def _predict(source: _RowSource, x: Float64Array, m: int) -> Float64Array:
     """``A @ x`` streamed over the chunks, in float64."""
     out = np.empty(m)
     start = 0
     for block in source.chunks():
         k = block.shape[0]
-        if start + k > m or block.shape[1] != x.shape[0]:
-            raise ValueError(
-                f"row chunk of shape {block.shape} at row {start} but expected (m_c, "
-                f"{x.shape[0]}) and {m} rows in all: the rows changed between passes"
-            )
+        _check_reread_chunk(block.shape, start, m, x.shape[0])
         with np.errstate(invalid="ignore", over="ignore"):
             out[start : start + k] = block.astype(np.float64, copy=False) @ x
         start += k
     if start != m:
         raise ValueError(f"rows yield {start} rows but expected {m}: the rows changed")
     return out
+
+
+def _residual_products(
+    source: _RowSource, x: Float64Array, y: Float64Array, w: Float64Array
+) -> tuple[Float64Array, Float64Array, Float64Array]:
+    """``r = A x - y``, ``A^T W r`` and ``A^T W y`` in one float64 read of the rows.
+
+    Only rows with ``w > 0`` enter the two products (the others may hold NaN).
+    """
+    m = y.shape[0]
+    r = np.empty(m)
+    atwr = np.zeros(x.shape[0])
+    atwy = np.zeros(x.shape[0])
+    buf = np.empty((0, x.shape[0]))
+    start = 0
+    for block in source.chunks():
+        k = block.shape[0]
+        _check_reread_chunk(block.shape, start, m, x.shape[0])
+        sl = slice(start, start + k)
+        start += k
+        if buf.shape[0] < k:
+            buf = np.empty((k, x.shape[0]))
+        dense = buf[:k]
+        np.copyto(dense, block)
+        with np.errstate(invalid="ignore", over="ignore"):
+            r[sl] = dense @ x - y[sl]
+        wk = w[sl]
+        use = wk > 0
+        if not use.any():
+            continue
+        rk, yk = r[sl], y[sl]
+        if not use.all():
+            dense, wk, rk, yk = dense[use], wk[use], rk[use], yk[use]
+        atwr += dense.T @ (wk * rk)
+        atwy += dense.T @ (wk * yk)
+    if start != m:
+        raise ValueError(f"rows yield {start} rows but expected {m}: the rows changed")
+    return r, atwr, atwy
 
 
 # --------------------------------------------------------------------------------------------
@@ -597,9 +676,13 @@ def kkt_residual(h: npt.ArrayLike, g: npt.ArrayLike, x: npt.ArrayLike) -> float:
     hm = np.asarray(h, dtype=np.float64)
     gv = np.asarray(g, dtype=np.float64)
     xv = np.asarray(x, dtype=np.float64)
-    grad = hm @ xv - gv
-    num = float(np.max(np.abs(np.minimum(xv, grad)), initial=0.0))
-    den = float(np.max(np.abs(gv), initial=0.0))
+    return _kkt_from_gradient(xv, hm @ xv - gv, gv)
+
+
+def _kkt_from_gradient(x: Float64Array, grad: Float64Array, g: Float64Array) -> float:
+    """:func:`kkt_residual` from the gradient ``H x - g`` and ``g`` (computed elsewhere)."""
+    num = float(np.max(np.abs(np.minimum(x, grad)), initial=0.0))
+    den = float(np.max(np.abs(g), initial=0.0))
     if den == 0.0:
         return 0.0 if num == 0.0 else math.inf
     return num / den
@@ -942,6 +1025,18 @@ class LightingOptions:
         pass's reweighted Gram, whose largest diagonal entry belongs to the rows that happen
         to fit best (smoothed-L1 weights reach ``1 / eps``), so ``lambda`` changed from pass to
         pass (:func:`solve_lighting`, Notes).
+    gram_precision : GramPrecision
+        Arithmetic of the data Gram's products. ``"float64"`` (the default). ``"float32"``:
+        each chunk's products in float32 (BLAS SSYRK, 1.7-2.3 x faster than DSYRK on one core
+        at 8192 x 1024), summed in float64; the QP is then solved exactly for that rounded Gram,
+        and the last pass's map is checked against the exact objective (one float64 read of
+        the rows: ``A^T W (A x - y)``). A KKT residual above 1e-5 there, or a failed solve,
+        redoes that pass with a float64 Gram (``LightingResult.gram_refits``). Measured on
+        seven photo-channel solves of the 100K benchmark (8192 rows, n = 32): maps within
+        2e-5 to 9e-4 (relative 2-norm) of float64's, KKT 1.5e-7 to 3.1e-7 against the exact
+        objective, the same residual RMS to 6 digits; 0.1 % noise on the targets moves the
+        map by 7e-3 to 6e-2. ALGORITHMS.md 5.5 calls float32 Grams unusable: that holds for
+        ``cond(A^T A)`` (7e8 at n = 32) without the regulariser.
     """
 
     smoothness: float = 1e-3
@@ -957,8 +1052,10 @@ class LightingOptions:
     smoothness_grid: tuple[float, ...] = ()
     holdout_fraction: float = 0.2
     reweighted_smoothness: ReweightedSmoothness = ReweightedSmoothness.FIRST_PASS
+    gram_precision: GramPrecision = GramPrecision.FLOAT64
 
     def __post_init__(self) -> None:
+        self.gram_precision = _enum_value(GramPrecision, self.gram_precision, "gram_precision")
         self.laplacian = _enum_value(LaplacianKind, self.laplacian, "laplacian")
         self.reweighted_smoothness = _enum_value(
             ReweightedSmoothness, self.reweighted_smoothness, "reweighted_smoothness"
@@ -1015,7 +1112,9 @@ class LightingResult:
     residual_rms : float
         ``sqrt(mean r^2)`` of ``r = A L - y`` over the rows of positive confidence.
     kkt : float
-        KKT residual of the last QP solve.
+        KKT residual of the returned map (the last pass's QP): against its float64 Gram, or,
+        with ``gram_precision="float32"``, against the exact objective (the rounded Gram's
+        own residual is below ``tol``).
     iterations : tuple of int
         Active-set iterations (factorisations) of each IRLS pass's QP.
     lambda_ : float
@@ -1033,6 +1132,9 @@ class LightingResult:
         With a grid: the robust loss on the held-out rows of each candidate, in the grid's
         (descending) order, divided by the held-out confidence; NaN for a candidate whose
         solve failed. Empty otherwise.
+    gram_refits : int
+        Passes solved again with a float64 Gram after the float32 one failed its check
+        (``gram_precision="float32"``); 0 otherwise.
     """
 
     light: Float64Array
@@ -1046,6 +1148,7 @@ class LightingResult:
     seconds: dict[str, float] = field(default_factory=dict)
     smoothness: float = math.nan
     holdout_loss: tuple[float, ...] = ()
+    gram_refits: int = 0
 
 
 def _huber_delta(ru: Float64Array, options: LightingOptions, eps: float) -> float:
@@ -1322,6 +1425,29 @@ def solve_lighting(
         assert t_mat is not None
         return t_mat.T @ h_ @ t_mat, t_mat.T @ g_
 
+    def vector_to_pixels(v: Float64Array) -> Float64Array:
+        """``T^T v``."""
+        if fast_haar:
+            return np.asarray(ihaar2d(v.reshape(1, n_, n_)), dtype=np.float64).reshape(n_var)
+        return v if t_mat is None else np.asarray(t_mat.T @ v)
+
+    def assemble(
+        weights_: Float64Array | ChunkWeights, single: bool
+    ) -> tuple[Float64Array, Float64Array, float]:
+        """The pass's pixel-domain data Gram, linear term and largest diagonal entry."""
+        h_, g_, stats_ = _gram(source, y, weights_, opts.chunk, single=single)
+        if h_.shape != (n_var, n_var):
+            raise ValueError(f"rows have {h_.shape[0]} columns but expected n^2 = {n_var}")
+        max_d = stats_.max_diag
+        if t_mat is not None or fast_haar:
+            t0_ = time.perf_counter()
+            h_, g_ = to_pixels(h_, g_)
+            h_ = 0.5 * (h_ + h_.T)
+            max_d = float(np.diag(h_).max())
+            seconds["gram"] += time.perf_counter() - t0_
+        seconds["gram"] += stats_.seconds
+        return h_, g_, max_d
+
     q = laplacian(n_, kind=opts.laplacian, angle_weighted=opts.angle_weighted).tocoo()
     abs_y = np.abs(y[used])
     typical = float(np.median(abs_y)) or float(abs_y.max()) or 1.0
@@ -1331,7 +1457,14 @@ def solve_lighting(
     # Smoothed-L1 weights need only the row's own residual, so reweighting is fused into the
     # next pass's Gram (one read of the rows per pass); Huber's delta needs all residuals first.
     fuse = opts.irls is IRLS.L1
-    seconds = {"gram": 0.0, "solve": 0.0, "residual": 0.0, "condition": 0.0, "select": 0.0}
+    seconds = {
+        "gram": 0.0,
+        "solve": 0.0,
+        "residual": 0.0,
+        "check": 0.0,
+        "condition": 0.0,
+        "select": 0.0,
+    }
 
     def select(x_start: Float64Array) -> tuple[float, tuple[float, ...], Float64Array]:
         """Hold-out choice of the relative smoothness (Notes); falls back to the fixed one."""
@@ -1340,7 +1473,13 @@ def solve_lighting(
         train = used & ~hold
         if min(int(hold.sum()), int(train.sum())) < _MIN_HOLDOUT_ROWS:
             return opts.smoothness, (), x_start
-        h_t, g_t, st = _gram(source, y, np.where(train, kappa, 0.0), opts.chunk)
+        h_t, g_t, st = _gram(
+            source,
+            y,
+            np.where(train, kappa, 0.0),
+            opts.chunk,
+            single=opts.gram_precision is GramPrecision.FLOAT32,
+        )
         max_d = st.max_diag
         if t_mat is not None or fast_haar:
             h_t, g_t = to_pixels(h_t, g_t)
@@ -1380,6 +1519,10 @@ def solve_lighting(
     r = np.zeros(m)
     h = np.zeros((0, 0))
     lam = 0.0
+    kkt = math.nan
+    refits = 0
+    mixed = opts.gram_precision is GramPrecision.FLOAT32
+    q_csr = q.tocsr()
     qp: QPResult | None = None
     for k in range(passes):
         weights: Float64Array | ChunkWeights
@@ -1399,17 +1542,8 @@ def solve_lighting(
 
         else:
             weights = kappa * omega
-        h, g, stats = _gram(source, y, weights, opts.chunk)
-        if h.shape != (n_var, n_var):
-            raise ValueError(f"rows have {h.shape[0]} columns but expected n^2 = {n_var}")
-        max_diag = stats.max_diag
-        if t_mat is not None or fast_haar:
-            t0 = time.perf_counter()
-            h, g = to_pixels(h, g)
-            h = 0.5 * (h + h.T)
-            max_diag = float(np.diag(h).max())
-            seconds["gram"] += time.perf_counter() - t0
-        seconds["gram"] += stats.seconds
+        last = k == passes - 1
+        h, g, max_diag = assemble(weights, mixed)
         if k == 0 or opts.reweighted_smoothness is ReweightedSmoothness.EACH_PASS:
             lam = smoothness * max_diag
         elif k == 1:  # the first reweighting sets lambda for every reweighted pass
@@ -1417,13 +1551,45 @@ def solve_lighting(
         if lam > 0:
             h[q.row, q.col] += lam * q.data
         t0 = time.perf_counter()
-        qp = solve_nonneg_qp(h, g, x0=x, tol=opts.tol, max_iter=opts.max_iter)
+        qp_k: QPResult | None
+        try:
+            qp_k = solve_nonneg_qp(h, g, x0=x, tol=opts.tol, max_iter=opts.max_iter)
+        except (ValueError, RuntimeError):
+            if not mixed:
+                raise
+            qp_k = None  # the float32 Gram's rounding broke the solve: float64 below
         seconds["solve"] += time.perf_counter() - t0
+        r_checked: Float64Array | None = None
+        if mixed and (last or qp_k is None):
+            kkt_exact = math.inf
+            if qp_k is not None:
+                # The last pass's map against the exact objective, in one float64 read.
+                t0 = time.perf_counter()
+                w_pass = kappa * omega if callable(weights) else weights
+                r_checked, atwr, atwy = _residual_products(source, coefficients(qp_k.x), y, w_pass)
+                grad = vector_to_pixels(atwr) + lam * (q_csr @ qp_k.x)
+                kkt_exact = _kkt_from_gradient(qp_k.x, grad, vector_to_pixels(atwy))
+                seconds["check"] += time.perf_counter() - t0
+            if kkt_exact > _MIXED_KKT_TOL:  # this pass again, with a float64 Gram
+                refits += 1
+                r_checked = None
+                h, g, _ = assemble(weights, False)
+                if lam > 0:
+                    h[q.row, q.col] += lam * q.data
+                t0 = time.perf_counter()
+                qp_k = solve_nonneg_qp(h, g, x0=x, tol=opts.tol, max_iter=opts.max_iter)
+                seconds["solve"] += time.perf_counter() - t0
+                kkt_exact = qp_k.kkt
+            kkt = kkt_exact
+        assert qp_k is not None  # the float64 solve raises instead
+        qp = qp_k
+        if not mixed:
+            kkt = qp.kkt
         iterations.append(qp.iterations)
         x = qp.x
-        if not fuse or k == passes - 1:
+        if not fuse or last:
             t0 = time.perf_counter()
-            r = _predict(source, coefficients(x), m) - y
+            r = _predict(source, coefficients(x), m) - y if r_checked is None else r_checked
             seconds["residual"] += time.perf_counter() - t0
             omega = irls_weights(r, used, opts, eps)
     if qp is None:  # unreachable: passes >= 1
@@ -1436,7 +1602,7 @@ def solve_lighting(
         light=x.reshape(n_, n_),
         weights=omega,
         residual_rms=residual_rms,
-        kkt=qp.kkt,
+        kkt=kkt,
         iterations=tuple(iterations),
         lambda_=lam,
         condition=condition,
@@ -1444,4 +1610,5 @@ def solve_lighting(
         seconds=seconds,
         smoothness=smoothness,
         holdout_loss=holdout_loss,
+        gram_refits=refits,
     )

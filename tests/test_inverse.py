@@ -428,6 +428,7 @@ class TestInvert:
         # The schema's defaults where a key is missing: 2 IRLS passes, lambda from the first.
         assert opts.lighting.irls_iterations == 2
         assert opts.lighting.reweighted_smoothness == "first_pass"
+        assert opts.lighting.gram_precision == "float32"
         old = options_from_config({"reweighted_smoothness": "each_pass"}, 2)
         assert old.lighting.reweighted_smoothness == "each_pass"
         grid = options_from_config({"smoothness_grid": [1e-4, 1e-2], "holdout_fraction": 0.1}, 2)

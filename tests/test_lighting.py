@@ -12,6 +12,7 @@ import scipy.optimize
 import scipy.sparse as sp
 
 from relight import sphere
+from relight.haar import haar2d
 from relight.lighting import (
     IRLS,
     LaplacianKind,
@@ -654,7 +655,7 @@ class TestSolveLighting:
         assert len(r.iterations) == 4 and all(k >= 1 for k in r.iterations)
         assert r.weights.shape == (y.size,) and np.all(r.weights > 0)
         assert np.all(r.light >= 0)
-        assert set(r.seconds) == {"gram", "solve", "residual", "condition", "select"}
+        assert set(r.seconds) == {"gram", "solve", "residual", "check", "condition", "select"}
         # lambda is relative to the data Gram of the last pass (whose weights are not returned)
         none = solve_lighting(rows, y, kappa, n, LightingOptions(irls="none"))
         _, _, stats = gram(rows, y)
@@ -910,3 +911,93 @@ class TestReweightedSmoothness:
     def test_unknown_mode_is_refused(self):
         with pytest.raises(ValueError, match="reweighted_smoothness"):
             LightingOptions(reweighted_smoothness="sometimes")
+
+
+class TestGramPrecision:
+    """``LightingOptions.gram_precision``: float32 Gram products, checked against float64."""
+
+    @pytest.fixture(scope="class")
+    @staticmethod
+    def noisy_realistic():
+        """n = 16, 20 000 float32 rows of cosine x cap x solid angle, sky-plus-sun, 1 % noise."""
+        rng = np.random.default_rng(30)
+        n = 16
+        rows = realistic_rows(rng, 20000, n)
+        clean = rows.astype(np.float64) @ sky_with_sun(n)
+        return n, rows, clean, clean * (1.0 + 0.01 * rng.normal(size=clean.size))
+
+    @pytest.mark.parametrize("transform", [None, "haar"])
+    def test_float32_map_is_float64_map_to_noise_level(self, noisy_realistic, transform):
+        # Measured: maps 4.3e-4 (pixel rows) and 1.3e-4 (Haar rows) apart, KKT against the
+        # exact objective 2.9e-7 and 1.1e-7, prediction error 0.016 for both precisions.
+        n, pixel_rows, clean, y = noisy_realistic
+        rows = pixel_rows
+        if transform == "haar":
+            rows = np.asarray(haar2d(rows.reshape(-1, n, n)), dtype=np.float32).reshape(-1, n * n)
+        ones = np.ones(y.size)
+        res = {
+            p: solve_lighting(
+                rows, y, ones, n, LightingOptions(gram_precision=p), transform=transform
+            )
+            for p in ("float64", "float32")
+        }
+        exact, fast = res["float64"], res["float32"]
+        assert rel_err(fast.light, exact.light) < 3e-3
+        assert 0 < fast.kkt <= 1e-5 and exact.kkt <= 1e-10
+        assert fast.gram_refits == 0 and exact.gram_refits == 0
+        assert fast.residual_rms == pytest.approx(exact.residual_rms, rel=1e-3)
+        assert fast.seconds["check"] > 0 and exact.seconds["check"] == 0
+        errors = [rel_err(pixel_rows @ r.light.ravel(), clean) for r in (exact, fast)]
+        assert errors[1] == pytest.approx(errors[0], rel=1e-3)
+
+    def test_rank_deficient_gram_is_solved_again_in_float64(self):
+        # Two columns equal to 1e-7 and no smoothness: cond(H) about 1e16. The float32 Gram's
+        # solve fails its check (or the solve), so the pass is redone with the float64 Gram,
+        # which with one pass ("none") is exactly the float64 run.
+        rng = np.random.default_rng(31)
+        n = 8
+        rows = positive_rows(rng, 500, n * n)
+        rows[:, 1] = rows[:, 0] * (1.0 + 1e-7 * rng.normal(size=500))
+        y = rows @ sky_with_sun(n)
+        res = {
+            p: solve_lighting(
+                rows,
+                y,
+                np.ones(y.size),
+                n,
+                LightingOptions(irls="none", smoothness=0.0, gram_precision=p),
+            )
+            for p in ("float64", "float32")
+        }
+        assert res["float32"].gram_refits == 1
+        np.testing.assert_array_equal(res["float32"].light, res["float64"].light)
+        assert res["float32"].kkt == res["float64"].kkt <= 1e-10
+
+    def test_float32_overflow_is_made_in_float64(self, well_posed):
+        # Rows of 1e25 overflow float32 products (1e50 > 3.4e38): every chunk is made in
+        # float64, so with one pass of unit weights the map is the float64 one, bit for bit.
+        n, rows, y, _ = well_posed
+        big, ones = rows * 1e25, np.ones(y.size)
+        res = {
+            p: solve_lighting(
+                big,
+                y * 1e25,
+                ones,
+                n,
+                LightingOptions(irls="none", smoothness=1e-6, gram_precision=p),
+            )
+            for p in ("float64", "float32")
+        }
+        np.testing.assert_array_equal(res["float32"].light, res["float64"].light)
+        assert res["float32"].gram_refits == 0 and res["float32"].kkt <= 1e-10
+
+    def test_bad_rows_are_still_counted(self, well_posed):
+        n, rows, y, _ = well_posed
+        bad = rows.copy()
+        bad[[3, 700], [5, 9]] = np.nan
+        with pytest.raises(ValueError, match="rows hold 2 NaN/Inf"):
+            solve_lighting(bad, y, np.ones(y.size), n, LightingOptions(gram_precision="float32"))
+
+    def test_unknown_precision_is_refused(self):
+        with pytest.raises(ValueError, match="gram_precision"):
+            LightingOptions(gram_precision="float16")

@@ -256,6 +256,14 @@ properties:
           Laplacian weight of the reweighted passes: set once from the first pass
           (first_pass), or from each pass's reweighted Gram (each_pass, the old behaviour).
         default: first_pass
+      gram_precision:
+        type: string
+        enum: [float32, float64]
+        description: >-
+          Arithmetic of the lighting Gram's products. float32: summed in float64, and each map
+          checked against the exact float64 objective (redone in float64 if its KKT residual
+          exceeds 1e-5).
+        default: float32
       qp_tol:
         type: number
         exclusiveMinimum: 0
