@@ -89,8 +89,12 @@ _HOLDOUT_SEED = 20090620
 _MIN_HOLDOUT_ROWS = 32
 # Mixed precision (LightingOptions.gram_precision="float32"): the largest KKT residual of the
 # last pass's map against the exact float64 objective before that pass is solved again with a
-# float64 Gram. Measured 1.5e-7 to 3.1e-7 on the 100K benchmark's rows at smoothness 1e-3.
+# float64 Gram. Measured 4e-8 to 4.3e-7 on the 100K benchmark's rows at smoothness 1e-3.
 _MIXED_KKT_TOL = 1e-5
+# Rows per float32 product, each summed into float64: 1024 rather than 4096 rows halves to
+# quarters the maps' distance from float64 (7e-4 -> 3.7e-4, 2.8e-4 -> 7e-5 on the 100K
+# benchmark's rows) for about 10 % more time per product.
+_SINGLE_ROWS = 1024
 
 
 class LaplacianKind(enum.StrEnum):
@@ -514,10 +518,15 @@ def _gram(
         sw = np.sqrt(wk)
         if buf32 is not None and not bad_rows:
             scaled32 = buf32[:kk]
+            swy32 = (sw * yk).astype(np.float32)
+            h_k = np.zeros_like(h)
+            g_k = np.zeros_like(g)
             with np.errstate(over="ignore", invalid="ignore"):
                 np.multiply(dense, sw.astype(np.float32)[:, None], out=scaled32, casting="unsafe")
-                h_k = scaled32.T @ scaled32  # same buffer on both sides: BLAS SSYRK
-                g_k = scaled32.T @ (sw * yk).astype(np.float32)
+                for b0 in range(0, kk, _SINGLE_ROWS):  # float32 sums over at most that many rows
+                    sub = scaled32[b0 : b0 + _SINGLE_ROWS]
+                    h_k += sub.T @ sub  # same buffer on both sides: BLAS SSYRK
+                    g_k += sub.T @ swy32[b0 : b0 + _SINGLE_ROWS]
             if np.isfinite(h_k).all() and np.isfinite(g_k).all():
                 h += h_k
                 g += g_k
@@ -1028,15 +1037,20 @@ class LightingOptions:
     gram_precision : GramPrecision
         Arithmetic of the data Gram's products. ``"float64"`` (the default). ``"float32"``:
         each chunk's products in float32 (BLAS SSYRK, 1.7-2.3 x faster than DSYRK on one core
-        at 8192 x 1024), summed in float64; the QP is then solved exactly for that rounded Gram,
+        at 8192 x 1024) over at most 1024 rows at a time, summed in float64; the QP is then
+        solved exactly for that rounded Gram,
         and the last pass's map is checked against the exact objective (one float64 read of
         the rows: ``A^T W (A x - y)``). A KKT residual above 1e-5 there, or a failed solve,
         redoes that pass with a float64 Gram (``LightingResult.gram_refits``). Measured on
-        seven photo-channel solves of the 100K benchmark (8192 rows, n = 32): maps within
-        2e-5 to 9e-4 (relative 2-norm) of float64's, KKT 1.5e-7 to 3.1e-7 against the exact
-        objective, the same residual RMS to 6 digits; 0.1 % noise on the targets moves the
-        map by 7e-3 to 6e-2. ALGORITHMS.md 5.5 calls float32 Grams unusable: that holds for
-        ``cond(A^T A)`` (7e8 at n = 32) without the regulariser.
+        seven photo-channel solves of the 100K benchmark (8192 rows, n = 32, two passes): maps
+        within 8.5e-6 to 3.7e-4 (relative 2-norm) of float64's, KKT 4e-8 to 4.3e-7 against
+        the exact objective, the same residual RMS to 6 digits, but final IRLS weights up to
+        0.4-0.8 % of the largest apart (weights ``1 / sqrt(r^2 + eps^2)`` magnify small
+        changes of well-fit rows); 0.1 % noise on the targets moves the map by 7e-3 to 6e-2.
+        ALGORITHMS.md 5.5 calls float32 Grams unusable: that holds for ``cond(A^T A)`` (7e8
+        at n = 32) without the regulariser. On noise-free rows float32 bounds the fit: on
+        exact rows with ``cond(H)`` 1e13 the residual stays at 5.5e-5 where float64 reaches
+        1.5e-10; use float64 there.
     """
 
     smoothness: float = 1e-3

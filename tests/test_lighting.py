@@ -928,8 +928,8 @@ class TestGramPrecision:
 
     @pytest.mark.parametrize("transform", [None, "haar"])
     def test_float32_map_is_float64_map_to_noise_level(self, noisy_realistic, transform):
-        # Measured: maps 4.3e-4 (pixel rows) and 1.3e-4 (Haar rows) apart, KKT against the
-        # exact objective 2.9e-7 and 1.1e-7, prediction error 0.016 for both precisions.
+        # Measured: maps 9.3e-5 (pixel rows) and 5.4e-5 (Haar rows) apart, KKT against the
+        # exact objective 6.1e-8 and 3.0e-8, prediction error 0.016 for both precisions.
         n, pixel_rows, clean, y = noisy_realistic
         rows = pixel_rows
         if transform == "haar":
