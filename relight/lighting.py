@@ -461,7 +461,7 @@ def _gram(
     one block, given as float64 (used to fuse an IRLS reweighting into the pass that reads the
     rows anyway); the caller then checks the targets.
 
-    ``single``: each chunk's products are made in float32 (BLAS SSYRK, 1.7-2.3 x faster than
+    ``single``: each chunk's products are made in float32 (BLAS SSYRK, 1.7-2.5 x faster than
     DSYRK on one core) and summed in float64; a chunk whose float32 products overflow is
     made in float64 instead. The caller checks the solution against the exact objective.
     """
@@ -1036,7 +1036,7 @@ class LightingOptions:
         pass (:func:`solve_lighting`, Notes).
     gram_precision : GramPrecision
         Arithmetic of the data Gram's products. ``"float64"`` (the default). ``"float32"``:
-        each chunk's products in float32 (BLAS SSYRK, 1.7-2.3 x faster than DSYRK on one core
+        each chunk's products in float32 (BLAS SSYRK, 1.7-2.5 x faster than DSYRK on one core
         at 8192 x 1024) over at most 1024 rows at a time, summed in float64; the QP is then
         solved exactly for that rounded Gram,
         and the last pass's map is checked against the exact objective (one float64 read of
