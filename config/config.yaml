@@ -83,9 +83,10 @@ inverse:
   # Laplacian weight of the reweighted passes: first_pass sets it once, from the first pass
   # (one objective for IRLS to descend); each_pass re-measures it on each reweighted Gram.
   reweighted_smoothness: first_pass
-  # Arithmetic of the lighting Gram's products: float32 is 1.8-2.3 x faster per product; each
-  # map is then checked against the exact objective and redone in float64 if it fails
-  # (docs/benchmarks.md). float64: every product in float64.
+  # Arithmetic of the lighting Gram's products. float32: the lighting steps take about 0.8 x
+  # as long; the last IRLS pass's map is checked against the exact objective and solved again
+  # in float64 if the check fails (docs/benchmarks.md). float64: every product in float64
+  # (for noise-free data, where float32 bounds the fit).
   gram_precision: float32
   qp_tol: 1.0e-10
   qp_max_iter: 200

@@ -260,9 +260,9 @@ properties:
         type: string
         enum: [float32, float64]
         description: >-
-          Arithmetic of the lighting Gram's products. float32: summed in float64, and each map
-          checked against the exact float64 objective (redone in float64 if its KKT residual
-          exceeds 1e-5).
+          Arithmetic of the lighting Gram's products. float32: summed in float64, and the last
+          IRLS pass's map checked against the exact float64 objective (solved again in float64
+          if its KKT residual exceeds 1e-5).
         default: float32
       qp_tol:
         type: number
