@@ -1427,6 +1427,12 @@ def solve_lighting(
             return np.asarray(haar2d(v.reshape(1, n_, n_)), dtype=np.float64).reshape(n_var)
         return v if t_mat is None else np.asarray(t_mat @ v)
 
+    def vector_to_pixels(v: Float64Array) -> Float64Array:
+        """``T^T v``."""
+        if fast_haar:
+            return np.asarray(ihaar2d(v.reshape(1, n_, n_)), dtype=np.float64).reshape(n_var)
+        return v if t_mat is None else np.asarray(t_mat.T @ v)
+
     def to_pixels(h_: Float64Array, g_: Float64Array) -> tuple[Float64Array, Float64Array]:
         """``T^T H T`` and ``T^T g``."""
         if fast_haar:
@@ -1434,16 +1440,9 @@ def solve_lighting(
             r1 = np.asarray(ihaar2d(h_.reshape(n_var, n_, n_)), dtype=np.float64)
             r1 = r1.reshape(n_var, n_var).T.copy()
             r2 = np.asarray(ihaar2d(r1.reshape(n_var, n_, n_)), dtype=np.float64)
-            gp = np.asarray(ihaar2d(g_.reshape(1, n_, n_)), dtype=np.float64).reshape(n_var)
-            return r2.reshape(n_var, n_var), gp
+            return r2.reshape(n_var, n_var), vector_to_pixels(g_)
         assert t_mat is not None
-        return t_mat.T @ h_ @ t_mat, t_mat.T @ g_
-
-    def vector_to_pixels(v: Float64Array) -> Float64Array:
-        """``T^T v``."""
-        if fast_haar:
-            return np.asarray(ihaar2d(v.reshape(1, n_, n_)), dtype=np.float64).reshape(n_var)
-        return v if t_mat is None else np.asarray(t_mat.T @ v)
+        return t_mat.T @ h_ @ t_mat, vector_to_pixels(g_)
 
     def assemble(
         weights_: Float64Array | ChunkWeights, single: bool
