@@ -73,8 +73,8 @@ def oracle(base: Path) -> None:
         print(f"  {label}: {int(sel.sum())} vertices, {value:.2f} dB")
 
     show("oracle albedo PSNR, all seen", seen)
-    for lo in (2, 4, 8):
-        show(f">= {lo} samples", count >= lo)
+    for least in (2, 4, 8):
+        show(f">= {least} samples", count >= least)
     nz = mesh.normals[:, 2]
     for lo, hi in ((-1.0, -0.5), (-0.5, 0.0), (0.0, 0.5), (0.5, 1.01)):
         show(f"normal z in [{lo}, {hi})", seen & (nz >= lo) & (nz < hi))

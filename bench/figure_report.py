@@ -38,6 +38,8 @@ def main() -> None:
     t0 = time.perf_counter()
     screenshot(page, args.out, width=args.width, height=args.height)
     shot = cv2.imread(str(args.out))
+    if shot is None:
+        raise SystemExit(f"{args.out}: the screenshot was not written or cannot be read")
     print(
         f"{args.out}: {shot.shape[1]} x {shot.shape[0]} screenshot of {page} "
         f"({page.stat().st_size / 1e6:.1f} MB) in {time.perf_counter() - t0:.1f} s"

@@ -38,7 +38,9 @@ def main() -> None:
     for k in picks:
         rmse, png, photo = entries[int(k)]
         im = Image.open(png).convert("RGB")
-        im = im.resize((args.width, round(im.height * args.width / im.width)), Image.LANCZOS)
+        im = im.resize(
+            (args.width, round(im.height * args.width / im.width)), Image.Resampling.LANCZOS
+        )
         ImageDraw.Draw(im).text(
             (8, 8), f"{photo}: sRGB RMSE {rmse:.3f} (rank {k + 1} of {len(entries)})", fill="white"
         )

@@ -33,10 +33,10 @@ from relight.haar import haar2d
 from relight.mesh import make_mesh, vertex_areas
 from relight.raycast import RayCaster
 from relight.render import envmap_radiance
-from relight.rotation import build_rotation_table
+from relight.rotation import RotationTable, build_rotation_table
 from relight.samples import SampleOptions, sample_photo
 from relight.synthetic import _look_at, _rotate_envmap_z, sky_envmap
-from relight.transport import TransportOptions, assemble_transport
+from relight.transport import Method, TransportOptions, assemble_transport
 from relight.visibility import VisibilityOptions, compute_visibility
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -123,16 +123,16 @@ def main() -> None:
         RenderOptions(supersample=4),
     )
     rows = []
-    tables = {}
+    tables: dict[int, RotationTable] = {}
     for n in (8, 16, 32, 64):
         vis = visibility(n)
         light_hat = haar2d(sphere.latlong_to_oct(env, n, 4).transpose(2, 0, 1)).transpose(1, 2, 0)
-        for method in ("direct", "rotation"):
-            if method == "rotation" and n > 32:
+        for method in (Method.DIRECT, Method.ROTATION):
+            if method is Method.ROTATION and n > 32:
                 continue  # a 64 x 64 pixel table for 1024 normals is about 1 GB
             table = None
             build = 0.0
-            if method == "rotation":
+            if method is Method.ROTATION:
                 t1 = time.perf_counter()
                 tables[n] = tables.get(n) or build_rotation_table(
                     n, n, 32, ss=4, domain="pixel", threshold=0.0
@@ -169,9 +169,13 @@ def main() -> None:
     if args.full:
         print("\n| all samples | n | method | K | s |")
         print("|---|---|---|---|---|")
-        for n, method, keep in ((16, "direct", 128), (32, "direct", 128), (32, "rotation", 128)):
+        for n, method, keep in (
+            (16, Method.DIRECT, 128),
+            (32, Method.DIRECT, 128),
+            (32, Method.ROTATION, 128),
+        ):
             vis = visibility(n)
-            table = tables.get(n) if method == "rotation" else None
+            table = tables.get(n) if method is Method.ROTATION else None
             opts = TransportOptions(resolution=n, keep=keep, method=method, local_resolution=n)
             t1 = time.perf_counter()
             assemble_transport(
