@@ -2,7 +2,7 @@
 
 Usage: python bench/inverse.py [--materials 6] [--iterations N] [--noise 0.01] [--cache DIR]
        [--specular-fraction 0,0.05] [--irls-iterations 2] [--reweighted-smoothness first_pass]
-       [--gram-precision float32] [--threads N]
+       [--gram-precision float32] [--threads N] [--oracle-lighting 1e-3,1e-4,1e-5]
        (and the options of --help)
 
 Every option not given on the command line is the workflow's default, the ``inverse:`` block
@@ -21,7 +21,9 @@ renderer is measured on the Mitsuba scenes (bench/inverse_accuracy.py).
 
 Prints one Markdown table: wall time of visibility, transport and each inverse step, the
 iterations, the final RMSE against the noise level, albedo PSNR after a per-channel scale,
-and the peak resident memory.
+and the peak resident memory. With ``--oracle-lighting`` it fits no reflectance: it solves one
+lighting step with the true reflectance at each smoothness weight given and prints the RMSE
+that those lights predict, the floor of a fit with that weight.
 """
 
 from __future__ import annotations
@@ -46,10 +48,19 @@ from relight import sphere
 from relight.brdf import BRDFBasis, Lambert, Phong, basis_from_merl
 from relight.haar import haar2d
 from relight.imageio import read_photo
-from relight.inverse import SampleSet, invert, options_from_config, photo_ranges
+from relight.inverse import (
+    InverseOptions,
+    SampleSet,
+    _lighting_subset,
+    invert,
+    options_from_config,
+    photo_ranges,
+)
+from relight.lighting import LightingOptions, solve_lighting
 from relight.logs import configure
 from relight.metrics import psnr_hdr
 from relight.synthetic import _rotate_envmap_z, sky_envmap
+from relight.threads import map_threads
 from relight.transport import Transport, TransportOptions, assemble_transport
 from relight.visibility import VisibilityOptions, compute_visibility
 
@@ -97,6 +108,64 @@ def truth_weights(mesh, n_lobes: int, n_materials: int, rng: np.random.Generator
     return c[material] * texture[:, None, None]
 
 
+def oracle_lighting(
+    transport: Transport,
+    samples: SampleSet,
+    w_true: np.ndarray,
+    clean: np.ndarray,
+    rgb: np.ndarray,
+    opts: InverseOptions,
+    smoothness: list[float],
+) -> None:
+    """The lighting step with the true reflectance: how close its lights predict the samples.
+
+    Each photo and channel is solved as the fit's lighting step solves it (the same seeded row
+    subset, IRLS passes and precision, from a zero start) but with the true basis weights in
+    the rows. The RMSE of the lights' predictions over every sample, against the noisy and the
+    clean observations, is the floor an alternation with this lighting step can reach.
+    """
+    n = transport.resolution
+    n_photos = samples.n_photos
+    ranges = photo_ranges(samples.photo, n_photos)
+    rng = np.random.default_rng(opts.seed)  # the subsets of invert's set-up, drawn alike
+    limit = math.ceil(opts.lighting_rows_per_texel * n * n)
+    kappa = samples.confidence
+    subsets = [_lighting_subset(kappa[sl], limit, rng) for sl in ranges]
+    w_samples = w_true[samples.vertex]
+    print(
+        f"oracle lighting: true reflectance, {sum(len(s) for s in subsets)} rows, "
+        f"{opts.lighting.irls_iterations} IRLS passes, {opts.lighting.gram_precision} products; "
+        f"noise RMS {float(np.sqrt(np.mean((rgb - clean) ** 2))):.4g}\n"
+    )
+    print("| smoothness | RMSE against the observations | against the clean radiance | s |")
+    print("|---|---|---|---|")
+    workers = opts.threads or len(os.sched_getaffinity(0))
+    for value in smoothness:
+        options = replace(opts.lighting, smoothness=value)
+
+        def task(job: tuple[int, int], options: LightingOptions = options) -> np.ndarray:
+            i, ch = job
+            sl, sub = ranges[i], subsets[i]
+            rows = transport.subset(sl).subset(sub).combined(w_samples[sl][sub][:, :, ch])
+            return solve_lighting(
+                rows.toarray(), rgb[sl][sub, ch], kappa[sl][sub], n, options, transform="haar"
+            ).light
+
+        t0 = time.perf_counter()
+        jobs = [(i, ch) for i in range(n_photos) for ch in range(3)]
+        maps = map_threads(task, jobs, workers)
+        seconds = time.perf_counter() - t0
+        pred = np.zeros_like(rgb)
+        for i, sl in enumerate(ranges):
+            light_i = np.stack(maps[3 * i : 3 * i + 3], axis=-1)
+            hat = haar2d(light_i.transpose(2, 0, 1)).transpose(1, 2, 0)
+            pred[sl] = transport.subset(sl).radiance(hat, w_samples[sl])
+        used = kappa > 0
+        rmse = float(np.sqrt(np.mean((pred[used] - rgb[used]) ** 2)))
+        rmse_clean = float(np.sqrt(np.mean((pred[used] - clean[used]) ** 2)))
+        print(f"| {value:g} | {rmse:.4g} | {rmse_clean:.4g} | {seconds:.1f} |", flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--materials", type=int, default=6)
@@ -123,6 +192,14 @@ def main() -> None:
     )
     parser.add_argument("--gram-precision", choices=("float32", "float64"), default=None)
     parser.add_argument("--threads", type=int, default=None, help="default: every core")
+    parser.add_argument(
+        "--oracle-lighting",
+        type=lambda text: [float(v) for v in text.split(",")],
+        default=None,
+        metavar="S1,S2,...",
+        help="instead of the fit: one lighting step with the true reflectance at each of these "
+        "smoothness weights, and the RMSE its lights predict (the floor the fit can reach)",
+    )
     parser.add_argument(
         "--specular-fraction",
         type=lambda text: [float(v) for v in text.split(",")],
@@ -201,6 +278,9 @@ def main() -> None:
         opts.lighting = replace(opts.lighting, smoothness=args.smoothness)
     if args.smoothness_grid is not None:
         opts.lighting = replace(opts.lighting, smoothness_grid=args.smoothness_grid)
+    if args.oracle_lighting:
+        oracle_lighting(transport, samples, w_true, clean, rgb, opts, args.oracle_lighting)
+        return
     t0 = time.perf_counter()
     result = invert(transport, samples, opts)
     t_inverse = time.perf_counter() - t0
