@@ -44,6 +44,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from transport import scene as torus_scene
 
+from relight import reflectance as refl
 from relight import sphere
 from relight.brdf import BRDFBasis, Lambert, Phong, basis_from_merl
 from relight.haar import haar2d
@@ -52,6 +53,7 @@ from relight.inverse import (
     InverseOptions,
     SampleSet,
     _lighting_subset,
+    _prepare,
     invert,
     options_from_config,
     photo_ranges,
@@ -166,6 +168,86 @@ def oracle_lighting(
         print(f"| {value:g} | {rmse:.4g} | {rmse_clean:.4g} | {seconds:.1f} |", flush=True)
 
 
+def oracle_reflectance(
+    transport: Transport,
+    samples: SampleSet,
+    w_true: np.ndarray,
+    light: np.ndarray,
+    opts: InverseOptions,
+    rounds: int,
+) -> None:
+    """Steps B1 and B2 under the true lights: how fast the reflectance alone converges.
+
+    From the fit's own initialisation (k-means, ``specular_fraction`` 0.05), each round solves
+    the blending weights (B1), then the materials (B2), then removes their per-material scale;
+    the weights are the confidences (no IRLS). The second run also tries, after each round, the
+    step ``x + s (x - x_prev)`` clipped at 0 for both factors, and keeps it where it lowers the
+    objective (``s`` grows 1.5 x on success and halves, to at least 1, on failure): the
+    extrapolation of alternating least squares. Prints the weighted squared error and the
+    albedo PSNR after each round.
+    """
+    setup = _prepare(transport, samples, opts)
+    y, n_v, vertex = setup.y, samples.n_vertices, samples.vertex
+    a = np.zeros((len(vertex), transport.n_lobes, 3), dtype=np.float32)
+    for i, sl in enumerate(setup.ranges):
+        hat = haar2d((light[i] / setup.y_scale).transpose(2, 0, 1)).transpose(1, 2, 0)
+        a[sl] = transport.subset(sl).basis_radiance(hat)
+    weights = setup.kappa.astype(np.float64)
+    observed = setup.valid
+    workers = opts.threads or len(os.sched_getaffinity(0))
+    c0, beta0 = refl.initial_materials(
+        setup.labels,
+        setup.cluster_colours,
+        np.pi * setup.lambert,
+        basis_size=transport.n_lobes,
+        specular_fraction=0.05,
+    )
+
+    def score_weights(w: np.ndarray) -> tuple[float, float]:
+        r = np.einsum("pbc,pbc->pc", a, w[vertex]) - y
+        albedo = psnr_hdr(w[observed, 0], w_true[observed, 0], scale=True)
+        return float(np.sum(weights[:, None] * r * r)), albedo
+
+    def score(beta: np.ndarray, c: np.ndarray) -> tuple[float, float]:
+        return score_weights(refl.vertex_weights(beta, c))
+
+    print(f"objective of the true reflectance (the noise): {score_weights(w_true)[0]:.6g}\n")
+    print("| round | objective, alternation | albedo dB | objective, extrapolated | albedo dB |")
+    print("|---|---|---|---|---|")
+    table: dict[bool, list[tuple[float, float]]] = {}
+    for extrapolate in (False, True):
+        c, beta = refl.renormalise(c0, beta0)
+        previous: tuple[np.ndarray, np.ndarray] | None = None
+        step = 1.0
+        table[extrapolate] = []
+        for _ in range(rounds):
+            beta = refl.solve_blending(
+                a, y, weights, vertex, c, n_v, l1=0.0, beta0=beta, workers=workers
+            ).beta
+            c, _ = refl.solve_materials(
+                a, y, weights, vertex, beta, n_materials=c.shape[0], workers=workers
+            )
+            c, beta = refl.renormalise(c, beta)
+            value = score(beta, c)
+            if extrapolate and previous is not None:
+                c_e, beta_e = refl.renormalise(
+                    np.maximum(c + step * (c - previous[0]), 0.0),
+                    np.maximum(beta + step * (beta - previous[1]), 0.0),
+                )
+                tried = score(beta_e, c_e)
+                previous = (c, beta)
+                if tried[0] < value[0]:
+                    c, beta, value = c_e, beta_e, tried
+                    step = min(1.5 * step, 16.0)
+                else:
+                    step = max(1.0, step / 2)
+            else:
+                previous = (c, beta)
+            table[extrapolate].append(value)
+    for k, ((f0, a0), (f1, a1)) in enumerate(zip(table[False], table[True], strict=True)):
+        print(f"| {k + 1} | {f0:.6g} | {a0:.2f} | {f1:.6g} | {a1:.2f} |")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--materials", type=int, default=6)
@@ -199,6 +281,14 @@ def main() -> None:
         metavar="S1,S2,...",
         help="instead of the fit: one lighting step with the true reflectance at each of these "
         "smoothness weights, and the RMSE its lights predict (the floor the fit can reach)",
+    )
+    parser.add_argument(
+        "--oracle-reflectance",
+        type=int,
+        default=None,
+        metavar="ROUNDS",
+        help="instead of the fit: ROUNDS of steps B1 and B2 under the true lights, from the fit's "
+        "initialisation, plainly and with an extrapolated step after each round",
     )
     parser.add_argument(
         "--specular-fraction",
@@ -280,6 +370,9 @@ def main() -> None:
         opts.lighting = replace(opts.lighting, smoothness_grid=args.smoothness_grid)
     if args.oracle_lighting:
         oracle_lighting(transport, samples, w_true, clean, rgb, opts, args.oracle_lighting)
+        return
+    if args.oracle_reflectance:
+        oracle_reflectance(transport, samples, w_true, light, opts, args.oracle_reflectance)
         return
     t0 = time.perf_counter()
     result = invert(transport, samples, opts)
