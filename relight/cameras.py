@@ -26,6 +26,13 @@ __all__ = [
 ]
 
 
+# Camera models without distortion: their projection needs no round-trip check.
+_UNDISTORTED_MODELS = frozenset({"SIMPLE_PINHOLE", "PINHOLE"})
+# Largest normalised-coordinate gap between a point's direction and the inverse of its
+# projection that still counts as the same ray (View.project).
+_ROUND_TRIP_TOL = 1e-6
+
+
 class CameraError(ValueError):
     """A camera model that cannot be read or is unusable; the message names the file."""
 
@@ -80,7 +87,10 @@ class View:
         Returns
         -------
         dirs : ndarray of shape (k, 3)
-            From the camera centre (:attr:`centre`) through each position.
+            From the camera centre (:attr:`centre`) through each position; NaN where the
+            camera model has no ray (a radial distortion that folds over, such as
+            SIMPLE_RADIAL with ``k < 0``, reaches only a disc of the image: the corners
+            beyond it are NaN).
         """
         uv = np.asarray(uv, dtype=np.float64)
         if uv.ndim != 2 or uv.shape[1] != 2:
@@ -99,7 +109,11 @@ class View:
         Returns
         -------
         uv : ndarray of shape (k, 2)
-            Pixel coordinates (column, row), COLMAP's convention; NaN behind the camera.
+            Pixel coordinates (column, row), COLMAP's convention. NaN behind the camera, and
+            NaN beyond the fold of a radial distortion: there the distortion polynomial turns
+            back, so such a point would land on the pixel of a point nearer the axis. A point
+            counts as beyond it when the model's own inverse (``cam_from_img``) does not give
+            its direction back within ``1e-6`` (about 1e-3 px at a focal length of 1000 px).
         depth : ndarray of shape (k,)
             z in camera coordinates (positive in front of the camera).
         """
@@ -109,6 +123,16 @@ class View:
         front = depth > 1e-12
         if front.any():
             uv[front] = self.camera.img_from_cam(point_in_cam[front], check_cheirality=False)
+            if self.camera.model.name not in _UNDISTORTED_MODELS:
+                idx = np.flatnonzero(front)
+                back = np.asarray(self.camera.cam_from_img(uv[idx]))
+                ray = point_in_cam[idx, :2] / point_in_cam[idx, 2:3]
+                with np.errstate(invalid="ignore"):
+                    off = np.max(np.abs(back - ray), axis=1) / np.maximum(
+                        1.0, np.max(np.abs(ray), axis=1)
+                    )
+                folded = ~(off <= _ROUND_TRIP_TOL)
+                uv[idx[folded]] = np.nan
         return uv, depth
 
 

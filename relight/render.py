@@ -202,7 +202,9 @@ def rasterize(
     Returns
     -------
     image : ndarray of shape (h, w, c), float32
-        Mean over the pixel's rays that hit the mesh (0 where none does).
+        Mean over the pixel's rays that hit the mesh (0 where none does). A position the
+        camera model has no ray through (beyond a radial distortion's fold,
+        :meth:`View.pixel_rays`) hits nothing.
     coverage : ndarray of shape (h, w), float32
         Fraction of the pixel's rays that hit the mesh.
     """
@@ -216,7 +218,14 @@ def rasterize(
     )
     dirs = view.pixel_rays(np.stack([uu.ravel(), vv.ravel()], 1))
     origins = np.broadcast_to(view.centre, dirs.shape)
-    t, face = caster.first_hit(origins, dirs)
+    # Positions the camera model has no ray through (beyond a distortion's fold) see nothing.
+    has_ray = np.isfinite(dirs).all(axis=1)
+    t = np.full(len(dirs), np.inf)
+    face = np.full(len(dirs), -1, dtype=np.int64)
+    if has_ray.all():
+        t, face = caster.first_hit(origins, dirs)
+    elif has_ray.any():
+        t[has_ray], face[has_ray] = caster.first_hit(origins[has_ray], dirs[has_ray])
     hit = face >= 0
     acc = np.zeros((len(dirs), values.shape[1]))
     if hit.any():

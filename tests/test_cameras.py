@@ -7,11 +7,24 @@ from scipy.spatial.transform import Rotation
 
 from relight.cameras import (
     CameraError,
+    View,
     _quaternion_from_rotation,
     pinhole_view,
     read_colmap_model,
     write_colmap_text,
 )
+
+
+def _folding_view():
+    """SIMPLE_RADIAL with k = -0.45 (a Liberty photo's SfM fit): its distortion turns back at
+    undistorted radius 1 / sqrt(3 * 0.45) = 0.861, distorted radius 0.574, inside the image
+    corners' 0.654."""
+    camera = pycolmap.Camera(
+        model="SIMPLE_RADIAL", width=800, height=1200, params=[1103.5, 400.0, 600.0, -0.45]
+    )
+    return View(
+        name="fold", camera=camera, cam_from_world=np.concatenate([np.eye(3), [[0], [0], [0.0]]], 1)
+    )
 
 
 def _random_views(rng, k=5):
@@ -105,6 +118,24 @@ class TestProject:
         with pytest.raises(ValueError, match=r"expected \(k, 3\)"):
             view.project(np.zeros((4, 2)))
 
+    def test_points_beyond_a_distortion_fold_project_nowhere(self):
+        view = _folding_view()
+        # Undistorted radii on both sides of the fold at 0.861, along x.
+        r = np.array([0.2, 0.5, 0.8, 0.95, 1.1])
+        pts = np.column_stack([r, np.zeros(5), np.ones(5)])
+        uv, depth = view.project(pts)
+        np.testing.assert_allclose(depth, 1.0)
+        inside = r < 1 / np.sqrt(3 * 0.45)
+        assert np.isfinite(uv[inside]).all()
+        assert np.isnan(uv[~inside]).all()  # they would land on pixels of points nearer the axis
+        # The raw model folds them back into the image: 1.1 lands at radius 0.50.
+        raw = np.asarray(view.camera.img_from_cam(pts[-1:]))[0]
+        assert abs((raw[0] - 400.0) / 1103.5 - 1.1 * (1 - 0.45 * 1.1**2)) < 1e-9
+        # Points inside the fold are unchanged: distorted radius r (1 + k r^2).
+        np.testing.assert_allclose(
+            (uv[inside, 0] - 400.0) / 1103.5, r[inside] * (1 - 0.45 * r[inside] ** 2), atol=1e-12
+        )
+
 
 class TestPixelRays:
     def test_rays_reproject_to_their_pixels(self):
@@ -120,3 +151,12 @@ class TestPixelRays:
         view = _random_views(np.random.default_rng(7), 1)[0]
         with pytest.raises(ValueError, match=r"expected \(k, 2\)"):
             view.pixel_rays(np.zeros((3, 3)))
+
+    def test_corners_beyond_a_distortion_fold_have_no_ray(self):
+        view = _folding_view()
+        uv = np.array([[0.5, 0.5], [400.0, 600.0], [400.0, 1.0], [799.5, 1199.5]])
+        dirs = view.pixel_rays(uv)
+        assert np.isnan(dirs[[0, 3]]).all()  # corners: distorted radius 0.654 > 0.574
+        np.testing.assert_allclose(np.linalg.norm(dirs[[1, 2]], axis=1), 1.0)
+        back, _ = view.project(view.centre + 2.0 * dirs[[1, 2]])
+        np.testing.assert_allclose(back, uv[[1, 2]], atol=1e-6)

@@ -1,12 +1,13 @@
 """Tests of the forward model: relight.render, relight.transport, relight.metrics, the CLI."""
 
 import numpy as np
+import pycolmap
 import pytest
 import trimesh
 
 from relight import sphere
 from relight.brdf import BRDFBasis, Lambert, Phong
-from relight.cameras import pinhole_view
+from relight.cameras import View, pinhole_view
 from relight.haar import haar2d
 from relight.mesh import make_mesh
 from relight.metrics import channel_scale, psnr_hdr, psnr_ldr
@@ -205,6 +206,26 @@ class TestRasterize:
         row = image[5, :, 0]  # a row that sees the plane, away from the roof
         np.testing.assert_allclose(row, x_plane, atol=1e-6)
         np.testing.assert_allclose(image[..., 1], 1.0)
+
+    def test_pixels_without_a_camera_ray_see_nothing(self, plane_with_roof):
+        # SIMPLE_RADIAL with k = -2 at focal 40 on a 40 x 40 image: the distortion turns back
+        # at distorted radius 0.27 (10.9 px), so the pixels farther from the centre have no ray.
+        mesh = plane_with_roof
+        camera = pycolmap.Camera(
+            model="SIMPLE_RADIAL", width=40, height=40, params=[40.0, 20.0, 20.0, -2.0]
+        )
+        # 1.5 above the plane: its edges are at undistorted radius 0.67, beyond the fold's 0.41.
+        cam = np.array([[1, 0, 0, 0.0], [0, -1, 0, 0.0], [0, 0, -1, 1.5]])
+        view = View(name="fold", camera=camera, cam_from_world=cam)
+        values = np.ones((mesh.n_vertices, 1))
+        caster = RayCaster(mesh.vertices, mesh.faces)
+        image, coverage = rasterize(mesh, view, values, caster, supersample=1)
+        u = np.arange(40) + 0.5 - 20.0
+        radius = np.hypot(u[None, :], u[:, None]) / 40.0
+        fold = 2 / 3 / np.sqrt(6.0)  # r (1 + k r^2) at r = 1 / sqrt(-3 k)
+        assert np.all(coverage[radius > fold + 1e-3] == 0.0)
+        assert np.all(coverage[radius < fold - 1e-3] == 1.0)  # the plane fills the rest
+        assert np.all(image[coverage == 0] == 0.0) and np.all(image[coverage == 1] == 1.0)
 
     def test_shape_error(self, plane_with_roof):
         view = pinhole_view(
