@@ -3,6 +3,7 @@
 Usage: python bench/inverse.py [--materials 6] [--iterations N] [--noise 0.01] [--cache DIR]
        [--specular-fraction 0,0.05] [--irls-iterations 2] [--reweighted-smoothness first_pass]
        [--gram-precision float32] [--threads N] [--oracle-lighting 1e-3,1e-4,1e-5]
+       [--oracle-reflectance 14]
        (and the options of --help)
 
 Every option not given on the command line is the workflow's default, the ``inverse:`` block
@@ -23,7 +24,9 @@ Prints one Markdown table: wall time of visibility, transport and each inverse s
 iterations, the final RMSE against the noise level, albedo PSNR after a per-channel scale,
 and the peak resident memory. With ``--oracle-lighting`` it fits no reflectance: it solves one
 lighting step with the true reflectance at each smoothness weight given and prints the RMSE
-that those lights predict, the floor of a fit with that weight.
+that those lights predict, the floor of a fit with that weight. With ``--oracle-reflectance``
+it fits no lights: it runs rounds of the reflectance steps under the true lights and prints
+their objective and albedo PSNR per round.
 """
 
 from __future__ import annotations
@@ -134,6 +137,7 @@ def oracle_lighting(
     kappa = samples.confidence
     subsets = [_lighting_subset(kappa[sl], limit, rng) for sl in ranges]
     w_samples = w_true[samples.vertex]
+    rgb = samples.rgb  # the observations the fit reads (clipped at 0)
     print(
         f"oracle lighting: true reflectance, {sum(len(s) for s in subsets)} rows, "
         f"{opts.lighting.irls_iterations} IRLS passes, {opts.lighting.gram_precision} products; "
