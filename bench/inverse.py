@@ -55,7 +55,6 @@ from relight.imageio import read_photo
 from relight.inverse import (
     InverseOptions,
     SampleSet,
-    _lighting_subset,
     _prepare,
     invert,
     options_from_config,
@@ -131,11 +130,8 @@ def oracle_lighting(
     """
     n = transport.resolution
     n_photos = samples.n_photos
-    ranges = photo_ranges(samples.photo, n_photos)
-    rng = np.random.default_rng(opts.seed)  # the subsets of invert's set-up, drawn alike
-    limit = math.ceil(opts.lighting_rows_per_texel * n * n)
-    kappa = samples.confidence
-    subsets = [_lighting_subset(kappa[sl], limit, rng) for sl in ranges]
+    setup = _prepare(transport, samples, opts)  # invert's own row subsets and confidences
+    ranges, subsets, kappa = setup.ranges, setup.subsets, setup.kappa
     w_samples = w_true[samples.vertex]
     rgb = samples.rgb  # the observations the fit reads (clipped at 0)
     print(
