@@ -3,7 +3,7 @@
 Usage: python bench/inverse.py [--materials 6] [--iterations N] [--noise 0.01] [--cache DIR]
        [--specular-fraction 0,0.05] [--irls-iterations 2] [--reweighted-smoothness first_pass]
        [--gram-precision float32] [--threads N] [--oracle-lighting 1e-3,1e-4,1e-5]
-       [--oracle-reflectance 14]
+       [--oracle-reflectance 14] [--extrapolation]
        (and the options of --help)
 
 Every option not given on the command line is the workflow's default, the ``inverse:`` block
@@ -268,6 +268,12 @@ def main() -> None:
         help="comma-separated candidates for hold-out selection ('' for a fixed weight)",
     )
     parser.add_argument("--blend-l1", type=float, default=None)
+    parser.add_argument(
+        "--extrapolation",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="try the extrapolated state after each outer iteration (InverseOptions)",
+    )
     parser.add_argument("--irls-iterations", type=int, default=None)
     parser.add_argument(
         "--reweighted-smoothness", choices=("first_pass", "each_pass"), default=None
@@ -364,6 +370,8 @@ def main() -> None:
         opts = replace(opts, specular_fraction=args.specular_fraction)
     if args.blend_l1 is not None:
         opts.blend_l1 = args.blend_l1
+    if args.extrapolation is not None:
+        opts.extrapolation = args.extrapolation
     if args.smoothness is not None:
         opts.lighting = replace(opts.lighting, smoothness=args.smoothness)
     if args.smoothness_grid is not None:

@@ -72,6 +72,9 @@ inverse:
   # Drop a specular basis BRDF whose share of the predicted radiance stays below this for two
   # iterations (logged; 0: keep all).
   drop_lobe_share: 1.0e-4
+  # In each material round after the first, try stepping the reflectance on along the round's
+  # change (kept if the objective falls).
+  extrapolation: false
   seed: 0
   # Lighting QP: Laplacian weight (relative to max diag), robust loss, solver limits.
   smoothness: 1.0e-3

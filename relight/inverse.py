@@ -120,6 +120,16 @@ class InverseOptions:
     threads : int
         Lighting solves run at once, each on one BLAS thread; 0 uses every core this process
         may run on. The result does not depend on it.
+    extrapolation : bool
+        In the material rounds from the second on, after B1 and B2, try the reflectance
+        stepped on along the round's change, ``x + s (x - x_0)`` for the materials and the
+        blending weights (``x_0`` as the round found them; clipped at 0), and keep it if its
+        robust objective under the same lights is lower: the line search of alternating
+        least squares (R. Bro, "Multi-way analysis in the food industry", PhD thesis,
+        University of Amsterdam, 1998). ``s`` starts at 1, grows 1.5 x after a step taken
+        (to at most 16) and halves after one refused (to at least 1). Each try costs two
+        objective evaluations (no transport is read); the history records the step of every
+        try (``extrapolated``, 0 where refused).
     drop_lobe_share : float
         A specular basis BRDF whose share of the predicted radiance (summed over the used
         samples) stays below this for two outer iterations in a row is dropped: its weights
@@ -142,6 +152,7 @@ class InverseOptions:
     min_irradiance: float = 1e-3
     max_albedo_ratio: float = 100.0
     drop_lobe_share: float = 1e-4
+    extrapolation: bool = False
 
     def __post_init__(self) -> None:
         if isinstance(self.lighting, dict):
@@ -189,8 +200,9 @@ class InverseOptions:
         self.specular_fraction = (
             tuple(float(v) for v in values) if len(values) > 1 else float(values[0])
         )
-        if not isinstance(self.chroma_weighted, bool):
-            raise ValueError(f"{self.chroma_weighted=} but expected a bool")
+        for name in ("chroma_weighted", "extrapolation"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name}={getattr(self, name)!r} but expected a bool")
 
 
 def options_from_config(inverse: dict[str, Any], n_materials: int) -> InverseOptions:
@@ -613,7 +625,14 @@ def _invert(
     lobes_dropped: list[dict[str, Any]] = []
     per_photo, light_rows = per_photo_all, light_rows_all
     workers = opts.threads or len(os.sched_getaffinity(0))
-    seconds = {"init": 0.0, "lighting": 0.0, "basis": 0.0, "blending": 0.0, "materials": 0.0}
+    seconds = {
+        "init": 0.0,
+        "lighting": 0.0,
+        "basis": 0.0,
+        "blending": 0.0,
+        "materials": 0.0,
+        "extrapolation": 0.0,
+    }
 
     # ---- initialisation (ALGORITHMS.md 5.7) ---------------------------------------------
     t0 = time.perf_counter()
@@ -655,9 +674,22 @@ def _invert(
     weights_pc = np.zeros((p_total, 3))
     a = np.zeros((p_total, n_b, 3), dtype=np.float32)
 
-    def residual(sl: slice, w_: Float64Array) -> Float64Array:
-        """Prediction minus observation (m, 3) of one photo's samples."""
-        return np.asarray(np.einsum("pbc,pbc->pc", a[sl], w_[vertex[sl]]) - y[sl])
+    def residual(
+        sl: slice, w_: Float64Array, a_: npt.NDArray[np.float32] | None = None
+    ) -> Float64Array:
+        """Prediction minus observation (m, 3) of one photo's samples (``a_``: default ``a``)."""
+        a_ = a if a_ is None else a_
+        return np.asarray(np.einsum("pbc,pbc->pc", a_[sl], w_[vertex[sl]]) - y[sl])
+
+    def robust(w_: Float64Array, a_: npt.NDArray[np.float32]) -> tuple[float, float]:
+        """The robust objective and the sum of squared residuals over the used samples."""
+        total, sq_ = 0.0, 0.0
+        for sl_ in ranges:
+            r_ = residual(sl_, w_, a_)
+            _, loss = _irls_all(r_, kappa[sl_], y[sl_], opts.lighting)
+            total += float(np.sum(kappa[sl_, None] * loss))
+            sq_ += float(np.sum((r_[used[sl_]]) ** 2))
+        return total, sq_
 
     def reweight(w_: Float64Array) -> None:
         """Every sample's confidence times the IRLS weight of its current residual."""
@@ -672,6 +704,7 @@ def _invert(
     previous = history[-1]["objective"] if history else math.inf
     converged = False
     iteration = first_iteration - 1
+    step = 1.0  # the extrapolation's (options.extrapolation)
     for iteration in range(first_iteration, opts.max_iterations + 1):
         t_it = time.perf_counter()
         w = refl.vertex_weights(beta, c)
@@ -739,7 +772,6 @@ def _invert(
 
         # ---- basis radiance and IRLS weights of every sample ----------------------------
         t0 = time.perf_counter()
-        objective = 0.0
 
         def basis_task(
             i_: int,
@@ -761,12 +793,14 @@ def _invert(
 
         # ---- B1, B2, B3: reflectance and gauge, a few rounds for the fixed lighting ------
         step_seconds["blending"] = step_seconds["materials"] = 0.0
+        taken: list[float] = []
         for inner in range(opts.material_iterations):
             if inner > 0:  # IRLS weights of the new reflectance's residuals
                 t0 = time.perf_counter()
                 reweight(refl.vertex_weights(beta, c))
                 step_seconds["basis"] += time.perf_counter() - t0
             t0 = time.perf_counter()
+            c_start, beta_start = c, beta
             blend = refl.solve_blending(
                 a, y, weights_pc, vertex, c, n_v, l1=opts.blend_l1, beta0=beta, workers=workers
             )
@@ -778,6 +812,24 @@ def _invert(
             )
             if len(active) < n_b:  # dropped lobes have zero columns: keep them at 0
                 c[:, np.setdiff1d(np.arange(n_b), active)] = 0.0
+            step_seconds["materials"] += time.perf_counter() - t0
+            if opts.extrapolation and inner > 0:  # the last round's change, stepped on
+                t0 = time.perf_counter()
+                c_e = np.maximum(c + step * (c - c_start), 0.0)
+                beta_e = np.maximum(beta + step * (beta - beta_start), 0.0)
+                objective_new, _ = robust(refl.vertex_weights(beta, c), a)
+                objective_e, _ = robust(refl.vertex_weights(beta_e, c_e), a)
+                if objective_e < objective_new:
+                    c, beta = c_e, beta_e
+                    taken.append(step)
+                    step = min(1.5 * step, 16.0)
+                else:
+                    taken.append(0.0)
+                    step = max(1.0, step / 2)
+                step_seconds["extrapolation"] = (
+                    step_seconds.get("extrapolation", 0.0) + time.perf_counter() - t0
+                )
+            t0 = time.perf_counter()
             c, beta, scale = refl.fix_gauge(
                 c,
                 beta,
@@ -822,12 +874,8 @@ def _invert(
                 )
 
         # ---- objective ------------------------------------------------------------------
-        sq = 0.0
-        for sl in ranges:
-            r = residual(sl, w)
-            _, loss = _irls_all(r, kappa[sl], y[sl], opts.lighting)
-            objective += float(np.sum(kappa[sl, None] * loss))
-            sq += float(np.sum((r[used[sl]]) ** 2))
+        objective, sq = robust(w, a)
+
         rmse = math.sqrt(sq / (3 * int(used.sum()))) * y_scale
         for key, value in step_seconds.items():
             seconds[key] += value
@@ -835,6 +883,7 @@ def _invert(
             "iteration": iteration,
             "objective": objective,
             "rmse": rmse,
+            "extrapolated": taken,
             "seconds": {k: round(v, 3) for k, v in step_seconds.items()},
             "total_seconds": round(time.perf_counter() - t_it, 3),
         }

@@ -311,6 +311,33 @@ class TestInvert:
             with pytest.raises(ValueError, match="specular_fraction"):
                 InverseOptions(specular_fraction=bad)
 
+    def test_the_extrapolated_step_lowers_the_objective_where_it_is_taken(self, problem):
+        """Rounds 2 on try stepping on along the last round's change; kept if lower.
+
+        One iteration of two rounds is the plain fit up to the second round's step, so with
+        the step taken it ends lower. Measured over 8 iterations of 4 rounds: objective 91.1
+        against 152.6 without.
+        """
+        t: Transport = problem["transport"]
+        s: SampleSet = problem["samples"]
+        base = InverseOptions(n_materials=2, max_iterations=1, specular_fraction=0.0)
+        base.material_iterations = 2
+        plain = invert(t, s, base)
+        ext = invert(t, s, dataclasses.replace(base, extrapolation=True))
+        assert plain.history[0]["extrapolated"] == []
+        assert ext.history[0]["extrapolated"] == [1.0]
+        assert ext.history[0]["objective"] < plain.history[0]["objective"]
+        base = dataclasses.replace(base, max_iterations=8, material_iterations=4)
+        plain = invert(t, s, base)
+        ext = invert(t, s, dataclasses.replace(base, extrapolation=True))
+        taken = [v for h in ext.history for v in h["extrapolated"]]
+        assert len(taken) == 8 * 3 and all(v == 0 or v >= 1 for v in taken)
+        assert ext.history[-1]["objective"] < 0.8 * plain.history[-1]["objective"]
+        assert np.all(ext.light >= 0) and np.all(ext.weights >= 0)
+        np.testing.assert_allclose(ext.weights[ext.observed, 0].mean(axis=0), 0.5, rtol=1e-6)
+        with pytest.raises(ValueError, match="extrapolation"):
+            InverseOptions(extrapolation=1)  # type: ignore[arg-type]
+
     def test_smoothness_grid_is_chosen_per_photo_and_shared_by_its_channels(self, problem):
         """Each photo's weight comes from the grid, on green, and serves all three channels."""
         grid = (1e-2, 1e-3, 1e-4, 1e-5, 1e-6)

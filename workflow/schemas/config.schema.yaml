@@ -225,6 +225,13 @@ properties:
           outer iterations is dropped (weights fixed at 0, its transport rows no longer read);
           0 keeps every lobe.
         default: 1.0e-4
+      extrapolation:
+        type: boolean
+        description: >
+          In the material rounds from the second on, step the materials and blending weights
+          on along the round's change and keep the step if the robust objective falls (two
+          objective evaluations per round).
+        default: false
       smoothness_grid:
         type: array
         items: {type: number, exclusiveMinimum: 0}
