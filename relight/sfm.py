@@ -41,6 +41,7 @@ __all__ = [
     "SfmOptions",
     "SfmReport",
     "Similarity",
+    "distortion_folds",
     "retrieval_pairs",
     "run_sfm",
     "similarity_align",
@@ -230,6 +231,9 @@ class SfmReport:
     n_verified_pairs : int
     world_from_sfm : list of list of float
         The 3 x 4 similarity ``[s R | t]`` applied to the mapper's model.
+    folded : list of str
+        Photos the mapper registered but whose fitted distortion folds over inside the frame
+        (:func:`distortion_folds`): left out, and counted in ``unregistered`` too.
     seconds : dict of str to float
         Wall time per sub-step.
     cpu_seconds : dict of str to float
@@ -249,6 +253,7 @@ class SfmReport:
     n_pairs: int
     n_verified_pairs: int
     world_from_sfm: list[list[float]]
+    folded: list[str] = field(default_factory=list)
     seconds: dict[str, float] = field(default_factory=dict)
     cpu_seconds: dict[str, float] = field(default_factory=dict)
     options: dict[str, Any] = field(default_factory=dict)
@@ -266,6 +271,62 @@ class SfmReport:
         """Write the report as JSON, atomically."""
         with atomic_path(path) as tmp:
             Path(tmp).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+
+
+def distortion_folds(camera: pycolmap.Camera, samples: int = 16) -> bool:
+    """Whether the camera's distortion folds over inside its frame (no ray for some pixels).
+
+    Parameters
+    ----------
+    camera : pycolmap.Camera
+        Any COLMAP camera model, with its width and height.
+    samples : int
+        Pixels tested per image edge (the four corners are always among them).
+
+    Returns
+    -------
+    bool
+        True if some pixel on the frame's border has no ray (``cam_from_img`` gives NaN) or
+        the model does not map that ray back to the pixel (within 1e-3 px).
+
+    Notes
+    -----
+    A radial polynomial such as SIMPLE_RADIAL's ``1 + k r^2`` with ``k < 0`` turns back at
+    ``r = 1 / sqrt(-3 k)``: points further out land on pixels nearer the axis, and pixels
+    beyond the turn have no ray. No lens does that inside its own frame, so such a camera is
+    a mapping failure. The border is enough: the distorted radius of a radial model grows
+    until the fold, so a fold inside the frame shows at the corners first.
+    """
+    w, h = float(camera.width), float(camera.height)
+    t = np.linspace(0.0, 1.0, max(int(samples), 2))
+    uv = np.concatenate(
+        [
+            np.stack([t * w, np.zeros_like(t)], 1),
+            np.stack([t * w, np.full_like(t, h)], 1),
+            np.stack([np.zeros_like(t), t * h], 1),
+            np.stack([np.full_like(t, w), t * h], 1),
+        ]
+    )
+    rays = np.asarray(camera.cam_from_img(uv), dtype=np.float64)
+    if not np.all(np.isfinite(rays)):
+        return True
+    back = np.asarray(
+        camera.img_from_cam(np.concatenate([rays, np.ones((len(rays), 1))], 1)),
+        dtype=np.float64,
+    )
+    return not bool(np.all(np.abs(back - uv) <= 1e-3))
+
+
+def _drop_folded(rec: pycolmap.Reconstruction) -> list[str]:
+    """Deregister the registered images whose camera folds over (their names, sorted)."""
+    folded = []
+    for image_id in sorted(rec.reg_image_ids()):
+        image = rec.image(image_id)
+        if image.camera is not None and distortion_folds(image.camera):
+            folded.append((image.name, image.frame_id))
+    for _, frame_id in folded:
+        rec.deregister_frame(frame_id)
+    return sorted(name for name, _ in folded)
 
 
 # --------------------------------------------------------------------------------------------
@@ -866,12 +927,22 @@ def run_sfm(
     models = pycolmap.incremental_mapping(database, colmap_images, raw, options=mapping)
     clock.stop("map")
     best = max(models.values(), key=lambda r: r.num_reg_images(), default=None)
+    folded = [] if best is None else _drop_folded(best)
+    if folded:
+        log.warning(
+            "sfm: %d registered photo(s) left out: their fitted distortion folds over inside "
+            "the frame, so some pixels have no ray and the camera is likely wrong: %s",
+            len(folded),
+            ", ".join(folded),
+        )
     n_reg = 0 if best is None else int(best.num_reg_images())
     if best is None or n_reg < opts.min_registered:
         raise SfmError(
             f"structure from motion registered {n_reg} of {len(names)} photos in its largest "
             f"model ({len(models)} models, {n_verified} of {n_pairs} pairs verified, "
-            f"{n_keypoints} keypoints) but at least {opts.min_registered} are needed; "
+            f"{n_keypoints} keypoints"
+            + (f", {len(folded)} left out for a folding distortion" if folded else "")
+            + f") but at least {opts.min_registered} are needed; "
             + _advice(len(names), opts)
         )
 
@@ -924,6 +995,7 @@ def run_sfm(
             n_pairs=int(n_pairs),
             n_verified_pairs=n_verified,
             world_from_sfm=world_from_sfm.matrix.tolist(),
+            folded=folded,
             seconds={k: round(v, 3) for k, v in seconds.items()},
             cpu_seconds={k: round(v, 3) for k, v in clock.cpu.items()},
             options={

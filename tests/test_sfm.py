@@ -16,6 +16,8 @@ from relight.sfm import (
     SfmError,
     SfmOptions,
     Similarity,
+    _drop_folded,
+    distortion_folds,
     retrieval_pairs,
     run_sfm,
     similarity_align,
@@ -142,6 +144,41 @@ class TestRetrievalPairs:
             retrieval_pairs([np.zeros((5, 128))] * 2, 0)
 
 
+def _camera(model: str, params: list[float]) -> pycolmap.Camera:
+    return pycolmap.Camera(model=model, width=800, height=1200, params=params)
+
+
+class TestDistortionFolds:
+    """A radial distortion that turns back inside the frame (pixels without a ray)."""
+
+    @pytest.mark.parametrize(
+        ("model", "params"),
+        [
+            ("SIMPLE_PINHOLE", [1103, 400, 600]),
+            ("PINHOLE", [1103, 1103, 400, 600]),
+            ("SIMPLE_RADIAL", [1103, 400, 600, 0.1]),
+            # turns back at distorted radius 0.86, beyond the corners' 0.654
+            ("SIMPLE_RADIAL", [1103, 400, 600, -0.2]),
+            ("RADIAL", [1103, 400, 600, -0.1, 0.02]),
+            ("OPENCV", [1103, 1103, 400, 600, -0.1, 0.02, 0.001, 0.001]),
+        ],
+    )
+    def test_plausible_lenses_do_not_fold(self, model, params):
+        assert not distortion_folds(_camera(model, params))
+
+    @pytest.mark.parametrize("k", [-0.454, -0.6, -2.0])
+    def test_a_fold_inside_the_frame_is_found(self, k):
+        """k = -0.454: the Liberty photo of the tenth session, fold at radius 0.571 < 0.654."""
+        assert distortion_folds(_camera("SIMPLE_RADIAL", [1103, 400, 600, k]))
+
+    def test_the_fold_at_the_corner(self):
+        """SIMPLE_RADIAL turns back at distorted radius 2 / (3 sqrt(-3 k)): just in, just out."""
+        corner = np.hypot(400, 600) / 1103
+        k_edge = -4.0 / (27.0 * corner**2)  # the fold exactly at the corner
+        assert distortion_folds(_camera("SIMPLE_RADIAL", [1103, 400, 600, 1.05 * k_edge]))
+        assert not distortion_folds(_camera("SIMPLE_RADIAL", [1103, 400, 600, 0.95 * k_edge]))
+
+
 class TestSfmOptions:
     @pytest.mark.parametrize(
         ("kwargs", "match"),
@@ -260,6 +297,27 @@ class TestRunSfm:
             [p.xyz for p in pycolmap.Reconstruction(root / "out" / "sparse").points3D.values()]
         )
         assert np.quantile(np.linalg.norm(points, axis=1), 0.95) == pytest.approx(1.0, rel=1e-6)
+
+    def test_a_folding_camera_is_deregistered(self, synthetic_sfm):
+        """None folds here; given a folding distortion, every photo of the model leaves it."""
+        root = synthetic_sfm["root"]
+        assert synthetic_sfm["report"].folded == []
+        rec = pycolmap.Reconstruction(root / "out" / "sparse")
+        assert _drop_folded(rec) == []
+        (camera,) = rec.cameras.values()  # camera_mode="single"
+        corner = np.hypot(camera.width, camera.height) / 2 / camera.focal_length
+        folding = pycolmap.Camera(
+            model="SIMPLE_RADIAL",
+            width=camera.width,
+            height=camera.height,
+            params=[camera.focal_length, camera.width / 2, camera.height / 2, -0.3 / corner**2],
+        )
+        assert distortion_folds(folding)
+        camera.model = folding.model
+        camera.params = folding.params
+        names = sorted(rec.image(i).name for i in rec.reg_image_ids())
+        assert _drop_folded(rec) == names
+        assert rec.num_reg_images() == 0 and rec.num_points3D() == 0
 
     def test_outputs(self, synthetic_sfm):
         root = synthetic_sfm["root"]
