@@ -306,6 +306,9 @@ class InverseResult:
     lobes_below : ndarray of shape (B,), int
         For each basis BRDF in use, the iterations in a row its share has stayed under
         ``options.drop_lobe_share`` (what a resumed fit goes on counting from).
+    extrapolation_step : float
+        The step ``s`` the next extrapolated try would take (``options.extrapolation``; what a
+        resumed fit goes on from).
     start : dict
         With several ``options.specular_fraction`` values: each one, its first iteration's
         robust objective and seconds, and the one chosen; empty otherwise.
@@ -327,6 +330,7 @@ class InverseResult:
     seconds: dict[str, float]
     lobes_dropped: list[dict[str, Any]] = field(default_factory=list)
     lobes_below: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.intp))
+    extrapolation_step: float = 1.0
     start: dict[str, Any] = field(default_factory=dict)
 
 
@@ -704,7 +708,8 @@ def _invert(
     previous = history[-1]["objective"] if history else math.inf
     converged = False
     iteration = first_iteration - 1
-    step = 1.0  # the extrapolation's (options.extrapolation)
+    # The extrapolation's step (options.extrapolation), carried on by a resumed fit.
+    step = 1.0 if resume is None else resume.extrapolation_step
     for iteration in range(first_iteration, opts.max_iterations + 1):
         t_it = time.perf_counter()
         w = refl.vertex_weights(beta, c)
@@ -982,6 +987,7 @@ def _invert(
         seconds=seconds,
         lobes_dropped=lobes_dropped,
         lobes_below=below,
+        extrapolation_step=step,
     )
 
 

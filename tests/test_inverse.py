@@ -329,12 +329,26 @@ class TestInvert:
         assert ext.history[0]["objective"] < plain.history[0]["objective"]
         base = dataclasses.replace(base, max_iterations=8, material_iterations=4)
         plain = invert(t, s, base)
-        ext = invert(t, s, dataclasses.replace(base, extrapolation=True))
+        ext_opts = dataclasses.replace(base, extrapolation=True)
+        ext = invert(t, s, ext_opts)
         taken = [v for h in ext.history for v in h["extrapolated"]]
         assert len(taken) == 8 * 3 and all(v == 0 or v >= 1 for v in taken)
         assert ext.history[-1]["objective"] < 0.8 * plain.history[-1]["objective"]
         assert np.all(ext.light >= 0) and np.all(ext.weights >= 0)
         np.testing.assert_allclose(ext.weights[ext.observed, 0].mean(axis=0), 0.5, rtol=1e-6)
+        # two starts: the chosen one goes on with its step, as if it had run alone
+        two = invert(t, s, dataclasses.replace(ext_opts, specular_fraction=(0.0, 0.05)))
+        alone = invert(t, s, dataclasses.replace(ext_opts, specular_fraction=0.05))
+        assert two.start["chosen"] == 0.05  # measured: 0.05's first objective is the lower
+        # the same steps taken; the objectives agree to the rounding of the resume's light
+        # (stored scaled), which the steps amplify (measured: 8.7e-5 after 8 iterations)
+        assert [h["extrapolated"] for h in two.history] == [
+            h["extrapolated"] for h in alone.history
+        ]
+        assert [h["objective"] for h in two.history] == pytest.approx(
+            [h["objective"] for h in alone.history], rel=1e-3
+        )
+        assert two.extrapolation_step == alone.extrapolation_step
         with pytest.raises(ValueError, match="extrapolation"):
             InverseOptions(extrapolation=1)  # type: ignore[arg-type]
 
