@@ -129,7 +129,9 @@ class InverseOptions:
         University of Amsterdam, 1998). ``s`` starts at 1, grows 1.5 x after a step taken
         (to at most 16) and halves after one refused (to at least 1). Each try costs two
         objective evaluations (no transport is read); the history records the step of every
-        try (``extrapolated``, 0 where refused).
+        try (``extrapolated``, 0 where refused). Off here, on in the workflow's
+        ``config/config.yaml`` (docs/benchmarks.md, "Eleventh session": better relighting on
+        the Mitsuba scenes, a worse albedo on the 100K benchmark).
     drop_lobe_share : float
         A specular basis BRDF whose share of the predicted radiance (summed over the used
         samples) stays below this for two outer iterations in a row is dropped: its weights

@@ -231,7 +231,7 @@ properties:
           In the material rounds from the second on, step the materials and blending weights
           on along the round's change and keep the step if the robust objective falls (two
           objective evaluations per round).
-        default: false
+        default: true
       smoothness_grid:
         type: array
         items: {type: number, exclusiveMinimum: 0}
