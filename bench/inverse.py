@@ -3,7 +3,7 @@
 Usage: python bench/inverse.py [--materials 6] [--iterations N] [--noise 0.01] [--cache DIR]
        [--specular-fraction 0,0.05] [--irls-iterations 2] [--reweighted-smoothness first_pass]
        [--gram-precision float32] [--threads N] [--oracle-lighting 1e-3,1e-4,1e-5]
-       [--oracle-reflectance 14] [--extrapolation]
+       [--oracle-reflectance 14] [--no-extrapolation]
        (and the options of --help)
 
 Every option not given on the command line is the workflow's default, the ``inverse:`` block
@@ -272,7 +272,7 @@ def main() -> None:
         "--extrapolation",
         action=argparse.BooleanOptionalAction,
         default=None,
-        help="try the extrapolated state after each outer iteration (InverseOptions)",
+        help="the extrapolated material step (InverseOptions.extrapolation; on in the workflow)",
     )
     parser.add_argument("--irls-iterations", type=int, default=None)
     parser.add_argument(
@@ -405,6 +405,7 @@ def main() -> None:
         ("inverse: basis radiance + IRLS weights", f"{s['basis']:.1f} s"),
         ("inverse: blending weights (B1)", f"{s['blending']:.1f} s"),
         ("inverse: materials + gauge (B2, B3)", f"{s['materials']:.1f} s"),
+        ("inverse: extrapolated tries", f"{s.get('extrapolation', 0.0):.1f} s"),
         ("inverse total", f"{t_inverse:.1f} s"),
         ("transport + inverse", f"{t_transport + t_inverse:.1f} s"),
         ("outer iterations (converged)", f"{result.iterations} ({result.converged})"),
