@@ -73,8 +73,8 @@ inverse:
   # iterations (logged; 0: keep all).
   drop_lobe_share: 1.0e-4
   # In each material round after the first, try stepping the reflectance on along the round's
-  # change (kept if the objective falls): on four Mitsuba scenes +0.1 to +0.8 dB of relit
-  # PSNR-H; on the 100K benchmark 1.2 dB less albedo (docs/benchmarks.md, "Eleventh session").
+  # change (kept if the objective falls): on four Mitsuba scenes +0.13 to +0.83 dB of relit
+  # PSNR-H; on the 100K benchmark 1.0 dB less albedo (docs/benchmarks.md, "Eleventh session").
   extrapolation: true
   seed: 0
   # Lighting QP: Laplacian weight (relative to max diag), robust loss, solver limits.
