@@ -680,18 +680,15 @@ def _invert(
     weights_pc = np.zeros((p_total, 3))
     a = np.zeros((p_total, n_b, 3), dtype=np.float32)
 
-    def residual(
-        sl: slice, w_: Float64Array, a_: npt.NDArray[np.float32] | None = None
-    ) -> Float64Array:
-        """Prediction minus observation (m, 3) of one photo's samples (``a_``: default ``a``)."""
-        a_ = a if a_ is None else a_
-        return np.asarray(np.einsum("pbc,pbc->pc", a_[sl], w_[vertex[sl]]) - y[sl])
+    def residual(sl: slice, w_: Float64Array) -> Float64Array:
+        """Prediction minus observation (m, 3) of one photo's samples."""
+        return np.asarray(np.einsum("pbc,pbc->pc", a[sl], w_[vertex[sl]]) - y[sl])
 
-    def robust(w_: Float64Array, a_: npt.NDArray[np.float32]) -> tuple[float, float]:
+    def robust(w_: Float64Array) -> tuple[float, float]:
         """The robust objective and the sum of squared residuals over the used samples."""
         total, sq_ = 0.0, 0.0
         for sl_ in ranges:
-            r_ = residual(sl_, w_, a_)
+            r_ = residual(sl_, w_)
             _, loss = _irls_all(r_, kappa[sl_], y[sl_], opts.lighting)
             total += float(np.sum(kappa[sl_, None] * loss))
             sq_ += float(np.sum((r_[used[sl_]]) ** 2))
@@ -824,8 +821,8 @@ def _invert(
                 t0 = time.perf_counter()
                 c_e = np.maximum(c + step * (c - c_start), 0.0)
                 beta_e = np.maximum(beta + step * (beta - beta_start), 0.0)
-                objective_new, _ = robust(refl.vertex_weights(beta, c), a)
-                objective_e, _ = robust(refl.vertex_weights(beta_e, c_e), a)
+                objective_new, _ = robust(refl.vertex_weights(beta, c))
+                objective_e, _ = robust(refl.vertex_weights(beta_e, c_e))
                 if objective_e < objective_new:
                     c, beta = c_e, beta_e
                     taken.append(step)
@@ -881,7 +878,7 @@ def _invert(
                 )
 
         # ---- objective ------------------------------------------------------------------
-        objective, sq = robust(w, a)
+        objective, sq = robust(w)
 
         rmse = math.sqrt(sq / (3 * int(used.sum()))) * y_scale
         for key, value in step_seconds.items():
