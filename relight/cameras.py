@@ -20,6 +20,7 @@ from relight.imageio import atomic_path
 __all__ = [
     "CameraError",
     "View",
+    "distortion_folds",
     "pinhole_view",
     "read_colmap_model",
     "write_colmap_text",
@@ -134,6 +135,54 @@ class View:
                 folded = ~(off <= _ROUND_TRIP_TOL)
                 uv[idx[folded]] = np.nan
         return uv, depth
+
+
+def distortion_folds(camera: pycolmap.Camera, samples: int = 16) -> bool:
+    """Whether the camera's distortion folds over inside its frame (no ray for some pixels).
+
+    Parameters
+    ----------
+    camera : pycolmap.Camera
+        Any COLMAP camera model, with its width and height.
+    samples : int
+        Pixels tested per image edge (the four corners are always among them).
+
+    Returns
+    -------
+    bool
+        True if some pixel on the frame's border has no ray (``cam_from_img`` gives NaN) or
+        the model does not map that ray back to the pixel (within 1e-3 px).
+
+    See Also
+    --------
+    View.project : sends points beyond such a fold to NaN.
+
+    Notes
+    -----
+    A radial polynomial such as SIMPLE_RADIAL's ``1 + k r^2`` with ``k < 0`` turns back at
+    ``r = 1 / sqrt(-3 k)``: points further out land on pixels nearer the axis, and pixels
+    beyond the turn have no ray. No lens does that inside its own frame, so such a camera is
+    a mapping failure. The border is enough: the distorted radius of a radial model grows
+    until the fold, so a fold inside the frame shows at the corners first.
+    """
+    w, h = float(camera.width), float(camera.height)
+    t = np.linspace(0.0, 1.0, max(int(samples), 2))
+    uv = np.concatenate(
+        [
+            np.stack([t * w, np.zeros_like(t)], 1),
+            np.stack([t * w, np.full_like(t, h)], 1),
+            np.stack([np.zeros_like(t), t * h], 1),
+            np.stack([np.full_like(t, w), t * h], 1),
+        ]
+    )
+    rays = np.asarray(camera.cam_from_img(uv), dtype=np.float64)
+    if not np.all(np.isfinite(rays)):
+        return True
+    back = np.asarray(
+        camera.img_from_cam(np.concatenate([rays, np.ones((len(rays), 1))], 1)),
+        dtype=np.float64,
+    )
+    return not bool(np.all(np.abs(back - uv) <= 1e-3))
 
 
 def pinhole_view(

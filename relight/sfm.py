@@ -30,6 +30,7 @@ import numpy.typing as npt
 import pycolmap
 from PIL import Image
 
+from relight.cameras import distortion_folds
 from relight.imageio import ImageError, atomic_path, read_mask, read_photo, write_exr, write_mask
 from relight.linearise import linear_to_srgb
 from relight.scene import find_mask
@@ -41,7 +42,6 @@ __all__ = [
     "SfmOptions",
     "SfmReport",
     "Similarity",
-    "distortion_folds",
     "retrieval_pairs",
     "run_sfm",
     "similarity_align",
@@ -233,7 +233,7 @@ class SfmReport:
         The 3 x 4 similarity ``[s R | t]`` applied to the mapper's model.
     folded : list of str
         Photos the mapper registered but whose fitted distortion folds over inside the frame
-        (:func:`distortion_folds`): left out, and counted in ``unregistered`` too.
+        (:func:`relight.cameras.distortion_folds`): left out, and counted in ``unregistered`` too.
     seconds : dict of str to float
         Wall time per sub-step.
     cpu_seconds : dict of str to float
@@ -271,50 +271,6 @@ class SfmReport:
         """Write the report as JSON, atomically."""
         with atomic_path(path) as tmp:
             Path(tmp).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
-
-
-def distortion_folds(camera: pycolmap.Camera, samples: int = 16) -> bool:
-    """Whether the camera's distortion folds over inside its frame (no ray for some pixels).
-
-    Parameters
-    ----------
-    camera : pycolmap.Camera
-        Any COLMAP camera model, with its width and height.
-    samples : int
-        Pixels tested per image edge (the four corners are always among them).
-
-    Returns
-    -------
-    bool
-        True if some pixel on the frame's border has no ray (``cam_from_img`` gives NaN) or
-        the model does not map that ray back to the pixel (within 1e-3 px).
-
-    Notes
-    -----
-    A radial polynomial such as SIMPLE_RADIAL's ``1 + k r^2`` with ``k < 0`` turns back at
-    ``r = 1 / sqrt(-3 k)``: points further out land on pixels nearer the axis, and pixels
-    beyond the turn have no ray. No lens does that inside its own frame, so such a camera is
-    a mapping failure. The border is enough: the distorted radius of a radial model grows
-    until the fold, so a fold inside the frame shows at the corners first.
-    """
-    w, h = float(camera.width), float(camera.height)
-    t = np.linspace(0.0, 1.0, max(int(samples), 2))
-    uv = np.concatenate(
-        [
-            np.stack([t * w, np.zeros_like(t)], 1),
-            np.stack([t * w, np.full_like(t, h)], 1),
-            np.stack([np.zeros_like(t), t * h], 1),
-            np.stack([np.full_like(t, w), t * h], 1),
-        ]
-    )
-    rays = np.asarray(camera.cam_from_img(uv), dtype=np.float64)
-    if not np.all(np.isfinite(rays)):
-        return True
-    back = np.asarray(
-        camera.img_from_cam(np.concatenate([rays, np.ones((len(rays), 1))], 1)),
-        dtype=np.float64,
-    )
-    return not bool(np.all(np.abs(back - uv) <= 1e-3))
 
 
 def _drop_folded(rec: pycolmap.Reconstruction) -> list[str]:

@@ -9,6 +9,7 @@ from relight.cameras import (
     CameraError,
     View,
     _quaternion_from_rotation,
+    distortion_folds,
     pinhole_view,
     read_colmap_model,
     write_colmap_text,
@@ -160,3 +161,38 @@ class TestPixelRays:
         np.testing.assert_allclose(np.linalg.norm(dirs[[1, 2]], axis=1), 1.0)
         back, _ = view.project(view.centre + 2.0 * dirs[[1, 2]])
         np.testing.assert_allclose(back, uv[[1, 2]], atol=1e-6)
+
+
+def _camera(model: str, params: list[float]) -> pycolmap.Camera:
+    return pycolmap.Camera(model=model, width=800, height=1200, params=params)
+
+
+class TestDistortionFolds:
+    """A radial distortion that turns back inside the frame (pixels without a ray)."""
+
+    @pytest.mark.parametrize(
+        ("model", "params"),
+        [
+            ("SIMPLE_PINHOLE", [1103, 400, 600]),
+            ("PINHOLE", [1103, 1103, 400, 600]),
+            ("SIMPLE_RADIAL", [1103, 400, 600, 0.1]),
+            # turns back at distorted radius 0.86, beyond the corners' 0.654
+            ("SIMPLE_RADIAL", [1103, 400, 600, -0.2]),
+            ("RADIAL", [1103, 400, 600, -0.1, 0.02]),
+            ("OPENCV", [1103, 1103, 400, 600, -0.1, 0.02, 0.001, 0.001]),
+        ],
+    )
+    def test_plausible_lenses_do_not_fold(self, model, params):
+        assert not distortion_folds(_camera(model, params))
+
+    @pytest.mark.parametrize("k", [-0.454, -0.6, -2.0])
+    def test_a_fold_inside_the_frame_is_found(self, k):
+        """k = -0.454: the Liberty photo of the tenth session, fold at radius 0.571 < 0.654."""
+        assert distortion_folds(_camera("SIMPLE_RADIAL", [1103, 400, 600, k]))
+
+    def test_the_fold_at_the_corner(self):
+        """SIMPLE_RADIAL turns back at distorted radius 2 / (3 sqrt(-3 k)): just in, just out."""
+        corner = np.hypot(400, 600) / 1103
+        k_edge = -4.0 / (27.0 * corner**2)  # the fold exactly at the corner
+        assert distortion_folds(_camera("SIMPLE_RADIAL", [1103, 400, 600, 1.05 * k_edge]))
+        assert not distortion_folds(_camera("SIMPLE_RADIAL", [1103, 400, 600, 0.95 * k_edge]))

@@ -10,14 +10,13 @@ import pycolmap
 import pytest
 from scipy.spatial.transform import Rotation
 
-from relight.cameras import read_colmap_model
+from relight.cameras import distortion_folds, read_colmap_model
 from relight.imageio import write_mask, write_png
 from relight.sfm import (
     SfmError,
     SfmOptions,
     Similarity,
     _drop_folded,
-    distortion_folds,
     retrieval_pairs,
     run_sfm,
     similarity_align,
@@ -142,41 +141,6 @@ class TestRetrievalPairs:
         assert retrieval_pairs([np.zeros((5, 128))], 3) == []
         with pytest.raises(ValueError, match="n_neighbours"):
             retrieval_pairs([np.zeros((5, 128))] * 2, 0)
-
-
-def _camera(model: str, params: list[float]) -> pycolmap.Camera:
-    return pycolmap.Camera(model=model, width=800, height=1200, params=params)
-
-
-class TestDistortionFolds:
-    """A radial distortion that turns back inside the frame (pixels without a ray)."""
-
-    @pytest.mark.parametrize(
-        ("model", "params"),
-        [
-            ("SIMPLE_PINHOLE", [1103, 400, 600]),
-            ("PINHOLE", [1103, 1103, 400, 600]),
-            ("SIMPLE_RADIAL", [1103, 400, 600, 0.1]),
-            # turns back at distorted radius 0.86, beyond the corners' 0.654
-            ("SIMPLE_RADIAL", [1103, 400, 600, -0.2]),
-            ("RADIAL", [1103, 400, 600, -0.1, 0.02]),
-            ("OPENCV", [1103, 1103, 400, 600, -0.1, 0.02, 0.001, 0.001]),
-        ],
-    )
-    def test_plausible_lenses_do_not_fold(self, model, params):
-        assert not distortion_folds(_camera(model, params))
-
-    @pytest.mark.parametrize("k", [-0.454, -0.6, -2.0])
-    def test_a_fold_inside_the_frame_is_found(self, k):
-        """k = -0.454: the Liberty photo of the tenth session, fold at radius 0.571 < 0.654."""
-        assert distortion_folds(_camera("SIMPLE_RADIAL", [1103, 400, 600, k]))
-
-    def test_the_fold_at_the_corner(self):
-        """SIMPLE_RADIAL turns back at distorted radius 2 / (3 sqrt(-3 k)): just in, just out."""
-        corner = np.hypot(400, 600) / 1103
-        k_edge = -4.0 / (27.0 * corner**2)  # the fold exactly at the corner
-        assert distortion_folds(_camera("SIMPLE_RADIAL", [1103, 400, 600, 1.05 * k_edge]))
-        assert not distortion_folds(_camera("SIMPLE_RADIAL", [1103, 400, 600, 0.95 * k_edge]))
 
 
 class TestSfmOptions:
