@@ -52,8 +52,11 @@ transport:
   chunk: 4096
 
 inverse:
-  # Outer iterations (lighting, blending, materials, gauge) and the stopping rule.
-  max_iterations: 10
+  # Outer iterations (lighting, blending, materials, gauge) and the stopping rule: the fit
+  # stops when the robust objective falls by less than tol in one iteration. max_iterations is
+  # a cap; at 10 (before 2026-12-23) it stopped the Mitsuba scenes' fits while they still fell
+  # by 0.4-1.3 % an iteration (docs/benchmarks.md, "Twelfth session").
+  max_iterations: 30
   tol: 1.0e-3
   # Samples per photo in the lighting step per texel of the map (0: all); materials use all.
   lighting_rows_per_texel: 8

@@ -160,8 +160,10 @@ properties:
       max_iterations:
         type: integer
         minimum: 1
-        description: Most outer iterations (lighting, blending weights, materials, gauge).
-        default: 10
+        description: >
+          Most outer iterations (lighting, blending weights, materials, gauge); the fit stops
+          sooner when the robust objective falls by less than tol in one iteration.
+        default: 30
       tol:
         type: number
         minimum: 0
