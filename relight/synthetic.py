@@ -91,7 +91,11 @@ class SyntheticOptions:
     elevation_deg : tuple of float
         Range of camera elevations above the horizon.
     spp : int
-        Mitsuba samples per pixel.
+        Mitsuba samples per pixel of the training photos.
+    test_spp : int or None
+        Samples per pixel of the held-out photos, which are the references of the relit
+        error measures: Monte Carlo noise in a reference lowers every PSNR measured against
+        it, whatever the model. None: ``spp``.
     max_depth : int
         Mitsuba path depth; 2 is direct lighting only (with shadows), which is what the
         model represents.
@@ -134,6 +138,7 @@ class SyntheticOptions:
     fov_deg: float = 40.0
     elevation_deg: tuple[float, float] = (-10.0, 55.0)
     spp: int = 64
+    test_spp: int | None = None
     max_depth: int = 2
     envmaps: list[str] = field(default_factory=list)
     same_light: bool = False
@@ -160,6 +165,8 @@ class SyntheticOptions:
         for name in ("n_photos", "width", "height", "spp", "envmap_height", "max_depth"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}={getattr(self, name)} but expected >= 1")
+        if self.test_spp is not None and int(self.test_spp) < 1:
+            raise ValueError(f"{self.test_spp=} but expected >= 1 or None")
         if int(self.n_test_photos) < 0:
             raise ValueError(f"{self.n_test_photos=} but expected >= 0")
         if min(self.width, self.height) < 16:
@@ -838,13 +845,14 @@ def _render_photos(
     *,
     photo_format: str,
     seed_offset: int,
+    spp: int,
     corrupt: bool = False,
 ) -> list[dict[str, Any]]:
     """Render, expose and write one photo per view; return their manifest entries.
 
     Writes ``out/photos/<name>``, ``out/masks/<stem>.png`` and ``out/envmaps/<stem>.exr``.
-    Photo k is rendered with Mitsuba seed ``options.seed * 1000 + seed_offset + k``. Entry
-    paths are relative to ``out``.
+    Photo k is rendered with ``spp`` samples per pixel and Mitsuba seed
+    ``options.seed * 1000 + seed_offset + k``. Entry paths are relative to ``out``.
     """
     caster = RayCaster(mesh.vertices, mesh.faces)
     (out / "photos").mkdir(parents=True, exist_ok=True)
@@ -859,7 +867,7 @@ def _render_photos(
             options.lobe_exponents,
             env,
             view,
-            spp=options.spp,
+            spp=spp,
             max_depth=options.max_depth,
         )
         image = render(scene, seed=options.seed * 1000 + seed_offset + k)
@@ -888,6 +896,7 @@ def _render_photos(
                 "object_pixels": int(mask.sum()),
                 "clipped_fraction": clipped,
                 "seconds": round(time.perf_counter() - t0, 3),
+                "spp": spp,
                 **info,
             }
         )
@@ -962,6 +971,7 @@ def generate_scene(
         out,
         photo_format=options.format,
         seed_offset=0,
+        spp=options.spp,
         corrupt=True,
     )
     test_dir = out / "test"
@@ -977,6 +987,7 @@ def generate_scene(
         test_dir,
         photo_format="exr",
         seed_offset=options.n_photos,
+        spp=options.spp if options.test_spp is None else options.test_spp,
     )
     for entry in test_photos:
         stem = Path(entry["name"]).stem

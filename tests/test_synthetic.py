@@ -315,6 +315,38 @@ class TestTestPhotos:
         ):
             assert (tmp_path / rel).read_bytes() == (root / "with" / rel).read_bytes(), rel
 
+    def test_test_spp_renders_only_the_references_cleaner(self, held_out, tmp_path):
+        from relight.imageio import read_exr, read_mask
+
+        root, _, with_ = held_out
+        kwargs = {
+            "subdivisions": 3,
+            "n_photos": 3,
+            "n_test_photos": 2,
+            "width": 32,
+            "height": 32,
+            "spp": 4,
+            "envmap_height": 16,
+            "seed": 3,
+        }
+        clean = generate_scene(SyntheticOptions(**kwargs, test_spp=64), tmp_path / "clean")
+        ref = generate_scene(SyntheticOptions(**kwargs, test_spp=1024), tmp_path / "ref")
+        for rel in ("photos/view_002.png", "envmaps/view_000.exr", "test/sparse/images.txt"):
+            assert (tmp_path / "clean" / rel).read_bytes() == (root / "with" / rel).read_bytes()
+        assert [e["spp"] for e in with_["test_photos"]] == [4, 4]
+        assert [e["spp"] for e in clean["test_photos"]] == [64, 64]
+        assert [p["spp"] for p in clean["photos"]] == [4, 4, 4]
+        for e in ref["test_photos"]:
+            mask = read_mask(tmp_path / "ref" / e["mask"])
+            truth = read_exr(tmp_path / "ref" / e["photo"])[mask]
+            err4 = np.mean((read_exr(root / "with" / e["photo"])[mask] - truth) ** 2)
+            err64 = np.mean((read_exr(tmp_path / "clean" / e["photo"])[mask] - truth) ** 2)
+            assert err64 < 0.25 * err4, e["name"]  # 16 x the samples: about 1/16 the variance
+
+    def test_test_spp_checked(self):
+        with pytest.raises(ValueError, match="test_spp"):
+            SyntheticOptions(test_spp=0)
+
 
 class TestFromSharedData:
     """A scanned mesh (Y up) under a real light probe, when ../shared/data is there."""

@@ -142,8 +142,15 @@ properties:
       spp:
         type: integer
         minimum: 1
-        description: Mitsuba samples per pixel.
+        description: Mitsuba samples per pixel of the training photos.
         default: 64
+      test_spp:
+        type: [integer, "null"]
+        minimum: 1
+        description: >
+          Samples per pixel of the held-out photos, the references of the relit error
+          measures (their Monte Carlo noise lowers every PSNR measured against them). Absent
+          or null: spp. No default is filled in, so a scene without it keeps its cached photos.
       max_depth:
         type: integer
         minimum: 1
