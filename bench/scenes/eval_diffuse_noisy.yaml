@@ -11,6 +11,8 @@ synthetic:
   width: 384
   height: 384
   spp: 128
+  # held-out photos: the references of the relit PSNRs, 8 x the samples (docs/benchmarks.md)
+  test_spp: 1024
   format: exr
   envmaps:
     - ../../../shared/data/envmaps/uffizi.hdr
