@@ -1,7 +1,8 @@
 """The inverse renderer at the paper's size: 100K vertices, 13 photos, 6 materials, 7 BRDFs.
 
 Usage: python bench/inverse.py [--materials 6] [--iterations N] [--noise 0.01] [--cache DIR]
-       [--specular-fraction 0,0.05] [--irls-iterations 2] [--reweighted-smoothness first_pass]
+       [--specular-fraction 0,0.05] [--irls l1] [--irls-iterations 2]
+       [--reweighted-smoothness first_pass]
        [--gram-precision float32] [--threads N] [--oracle-lighting 1e-3,1e-4,1e-5]
        [--oracle-reflectance 14] [--no-extrapolation]
        (and the options of --help)
@@ -274,6 +275,7 @@ def main() -> None:
         default=None,
         help="the extrapolated material step (InverseOptions.extrapolation; on in the workflow)",
     )
+    parser.add_argument("--irls", choices=("l1", "huber", "none"), default=None)
     parser.add_argument("--irls-iterations", type=int, default=None)
     parser.add_argument(
         "--reweighted-smoothness", choices=("first_pass", "each_pass"), default=None
@@ -351,6 +353,8 @@ def main() -> None:
     )
     # The workflow's defaults (config/config.yaml), which is what a user's run solves with.
     defaults = yaml.safe_load((ROOT / "config" / "config.yaml").read_text())["inverse"]
+    if args.irls is not None:
+        defaults["irls"] = args.irls
     if args.irls_iterations is not None:
         defaults["irls_iterations"] = args.irls_iterations
     if args.reweighted_smoothness is not None:
