@@ -86,8 +86,9 @@ inverse:
   smoothness_grid: []
   holdout_fraction: 0.2
   # Robust loss: l1 (smoothed), huber (delta from the residuals' MAD) or none (least squares).
-  # On clean synthetic photos huber and none give a better albedo; huber took the 100K
-  # benchmark to 670 s against 163 s (docs/benchmarks.md, "Thirteenth session").
+  # huber gave a better albedo on three of the four Mitsuba scenes, none the best on the clean
+  # diffuse one; huber took the 100K benchmark to 670 s against 163 s (docs/benchmarks.md,
+  # "Thirteenth session").
   irls: l1
   irls_iterations: 2
   # Laplacian weight of the reweighted passes: first_pass sets it once, from the first pass
