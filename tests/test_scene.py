@@ -48,6 +48,24 @@ class TestLoadScene:
         assert syn["n_photos"] == 3 and syn["width"] == 256 and syn["lobe_exponents"] == [50, 500]
         assert scene.encoding == "srgb" and scene.geometry_source == "given"
 
+    def test_every_bench_scene_validates(self):
+        paths = sorted((ROOT / "bench").glob("*scenes/*.yaml"))
+        assert len(paths) > 20
+        for path in paths:
+            assert load_scene(path, SCHEMA).name == path.stem
+
+    def test_test_spp_not_filled_in(self, tmp_path):
+        # absent, the synthesize parameters stay as they were, so cached photos stay valid
+        scene = load_scene(_write(tmp_path / "s.yaml", {"synthetic": {"n_photos": 3}}), SCHEMA)
+        assert "test_spp" not in scene.data["synthetic"]
+        given = {"synthetic": {"n_photos": 3, "test_spp": 512}}
+        assert load_scene(_write(tmp_path / "t.yaml", given), SCHEMA).data["synthetic"] == {
+            **scene.data["synthetic"],
+            "test_spp": 512,
+        }
+        with pytest.raises(SceneError, match=r"synthetic/test_spp"):
+            load_scene(_write(tmp_path / "u.yaml", {"synthetic": {"test_spp": 0}}), SCHEMA)
+
     def test_unknown_key_named(self, tmp_path):
         p = _write(tmp_path / "s.yaml", {"synthetic": {"n_photo": 3}})
         with pytest.raises(SceneError, match=r"n_photo.*unexpected"):
