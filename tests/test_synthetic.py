@@ -225,21 +225,24 @@ class TestGenerateScene:
             generate_scene(opts, tmp_path / "out")
 
 
+# The small scene of the held-out tests (without its held-out photos).
+SMALL_SCENE = {
+    "subdivisions": 3,
+    "n_photos": 3,
+    "width": 32,
+    "height": 32,
+    "spp": 4,
+    "envmap_height": 16,
+    "seed": 3,
+}
+
+
 @pytest.fixture(scope="module")
 def held_out(tmp_path_factory):
     """The same small scene without and with 2 held-out photos."""
     root = tmp_path_factory.mktemp("held_out")
-    kwargs = {
-        "subdivisions": 3,
-        "n_photos": 3,
-        "width": 32,
-        "height": 32,
-        "spp": 4,
-        "envmap_height": 16,
-        "seed": 3,
-    }
-    without = generate_scene(SyntheticOptions(**kwargs), root / "without")
-    with_ = generate_scene(SyntheticOptions(**kwargs, n_test_photos=2), root / "with")
+    without = generate_scene(SyntheticOptions(**SMALL_SCENE), root / "without")
+    with_ = generate_scene(SyntheticOptions(**SMALL_SCENE, n_test_photos=2), root / "with")
     return root, without, with_
 
 
@@ -297,17 +300,7 @@ class TestTestPhotos:
 
     def test_deterministic(self, held_out, tmp_path):
         root, _, _ = held_out
-        opts = SyntheticOptions(
-            subdivisions=3,
-            n_photos=3,
-            n_test_photos=2,
-            width=32,
-            height=32,
-            spp=4,
-            envmap_height=16,
-            seed=3,
-        )
-        generate_scene(opts, tmp_path)
+        generate_scene(SyntheticOptions(**SMALL_SCENE, n_test_photos=2), tmp_path)
         for rel in (
             "test/photos/test_001.exr",
             "test/envmaps/test_000.exr",
@@ -319,16 +312,7 @@ class TestTestPhotos:
         from relight.imageio import read_exr, read_mask
 
         root, _, with_ = held_out
-        kwargs = {
-            "subdivisions": 3,
-            "n_photos": 3,
-            "n_test_photos": 2,
-            "width": 32,
-            "height": 32,
-            "spp": 4,
-            "envmap_height": 16,
-            "seed": 3,
-        }
+        kwargs = {**SMALL_SCENE, "n_test_photos": 2}
         clean = generate_scene(SyntheticOptions(**kwargs, test_spp=64), tmp_path / "clean")
         ref = generate_scene(SyntheticOptions(**kwargs, test_spp=1024), tmp_path / "ref")
         for rel in ("photos/view_002.png", "envmaps/view_000.exr", "test/sparse/images.txt"):
