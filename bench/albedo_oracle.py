@@ -9,7 +9,10 @@ the true specular weights. Its PSNR against the true albedo (per-channel scale) 
 that the samples and the forward model set for the inverse renderer; the script prints it
 overall, by samples per vertex, by normal direction and for vertices on and off material
 boundaries, with the samples' relative error against the true model's prediction, and the fitted
-model's albedo PSNR when ``relight/model.npz`` exists.
+model's albedo PSNR when ``relight/model.npz`` exists. Where the scene has held-out photos, it
+also prints the oracle's albedo PSNR in their images, the figure that ``evaluate`` reports as
+"in images" (the held-out views' masked pixels pooled, one scale per channel; vertices no
+sample saw take their neighbours' albedo, as in every render of the product).
 """
 
 from __future__ import annotations
@@ -20,11 +23,14 @@ from pathlib import Path
 import numpy as np
 
 from relight import sphere
+from relight.evaluation import albedo_pixels_in_view, albedo_psnr, held_out_photos
 from relight.haar import haar2d
-from relight.imageio import read_photo
+from relight.imageio import read_mask, read_photo
 from relight.inverse import photo_ranges
-from relight.mesh import load_mesh
+from relight.mesh import Mesh, load_mesh
 from relight.metrics import psnr_hdr
+from relight.model import fill_unobserved
+from relight.raycast import RayCaster
 from relight.samples import load_samples
 from relight.transport import Transport
 
@@ -86,6 +92,7 @@ def oracle(base: Path) -> None:
         boundary[f[cut, i0]] = boundary[f[cut, i1]] = True
     show("on material boundaries", seen & boundary)
     show("off material boundaries", seen & ~boundary)
+    images(base, mesh, est, albedo, seen)
     model = base / "relight" / "model.npz"
     if model.is_file():
         fit = np.load(model)
@@ -94,6 +101,25 @@ def oracle(base: Path) -> None:
         print(f"  fitted model: {value:.2f} dB; against the oracle: ", end="")
         both = observed & seen
         print(f"{psnr_hdr(fit['weights'][both, 0], est[both], scale=True):.2f} dB")
+
+
+def images(base: Path, mesh: Mesh, est: np.ndarray, albedo: np.ndarray, seen: np.ndarray) -> None:
+    """Print the oracle's albedo PSNR in the held-out images (as ``evaluate`` scores it)."""
+    synthetic = base / "synthetic"
+    tests = held_out_photos(synthetic)
+    if not tests:
+        print("  in the held-out images: the scene has none")
+        return
+    filled = fill_unobserved(mesh.faces, est[:, None, :], seen)[:, 0, :]
+    caster = RayCaster(mesh.vertices, mesh.faces)
+    pixels = []
+    for entry in tests:
+        view = entry["view"]
+        mask = read_mask(synthetic / entry["mask"], shape=(view.height, view.width))
+        pixels.append(albedo_pixels_in_view(mesh, view, mask, filled, albedo, caster))
+    both = np.concatenate(pixels)
+    score = albedo_psnr(both[:, :3], both[:, 3:], np.ones(len(both), bool))
+    print(f"  oracle albedo PSNR in the {len(tests)} held-out images: {score['psnr']:.2f} dB")
 
 
 def main() -> None:

@@ -49,10 +49,12 @@ from relight.metrics import channel_scale, psnr_hdr, psnr_ldr
 
 __all__ = [
     "LUMINANCE",
+    "albedo_pixels_in_view",
     "albedo_psnr",
     "angular_error_deg",
     "dominant_direction",
     "evaluate_scene",
+    "held_out_photos",
     "irradiance_map",
     "light_errors",
     "relit_metrics",
@@ -416,6 +418,54 @@ def albedo_psnr(est: npt.ArrayLike, true: npt.ArrayLike, mask: npt.ArrayLike) ->
     }
 
 
+def albedo_pixels_in_view(
+    mesh: Any,
+    view: Any,
+    mask: npt.ArrayLike,
+    est: npt.ArrayLike,
+    true: npt.ArrayLike,
+    caster: Any,
+) -> np.ndarray:
+    """An estimated and the true per-vertex albedo through one camera, inside its mask.
+
+    Parameters
+    ----------
+    mesh : relight.mesh.Mesh
+    view : relight.cameras.View
+    mask : array_like of shape (h, w), bool
+        The object's pixels in that view.
+    est, true : array_like of shape (V, 3)
+        Per-vertex albedo (every vertex set: fill the unobserved ones first).
+    caster : relight.raycast.RayCaster
+        Built on ``mesh``.
+
+    Returns
+    -------
+    pixels : ndarray of shape (k, 6)
+        The estimate's 3 channels, then the truth's, at the k pixels inside the mask that the
+        mesh covers by more than half (:func:`relight.render.rasterize`); what
+        :func:`albedo_psnr` scores in images.
+
+    Raises
+    ------
+    ValueError
+        If ``est`` and ``true`` are not both (V, 3) for the mesh's V vertices, or the mask is
+        not the view's (h, w).
+    """
+    from relight.render import rasterize
+
+    e = np.asarray(est, dtype=np.float64)
+    t = np.asarray(true, dtype=np.float64)
+    m = np.asarray(mask, dtype=bool)
+    n_v = mesh.n_vertices
+    if e.shape != (n_v, 3) or t.shape != (n_v, 3):
+        raise ValueError(f"{e.shape=} and {t.shape=} but expected ({n_v}, 3) for the mesh")
+    if m.shape != (view.height, view.width):
+        raise ValueError(f"{m.shape=} but expected ({view.height}, {view.width}) for {view.name}")
+    both, cover = rasterize(mesh, view, np.concatenate([e, t], 1), caster)
+    return np.asarray(both[m & (cover > 0.5)], dtype=np.float64)
+
+
 def _pixel_albedo_psnr(pixels: np.ndarray) -> dict:
     """:func:`albedo_psnr` of pixels (k, 6): the estimate's 3 channels, then the truth's."""
     score = albedo_psnr(pixels[:, :3], pixels[:, 3:], np.ones(len(pixels), bool))
@@ -504,7 +554,33 @@ def _encode(image: np.ndarray) -> np.ndarray:
     return np.round(srgb * 255.0).astype(np.uint8)
 
 
-def _test_photos(synthetic_dir: Path, manifest: dict) -> list[dict[str, Any]]:
+def held_out_photos(
+    synthetic_dir: str | Path, manifest: dict | None = None
+) -> list[dict[str, Any]]:
+    """The held-out photos of a synthetic scene, each manifest entry with its camera.
+
+    Parameters
+    ----------
+    synthetic_dir : path
+        The ``synthetic/`` folder (``manifest.json``, ``test/sparse``).
+    manifest : dict, optional
+        Its manifest, if already read.
+
+    Returns
+    -------
+    list of dict
+        The manifest's ``test_photos`` entries (``photo``, ``mask``, ``envmap`` relative to
+        ``synthetic_dir``), each with ``view``: its :class:`relight.cameras.View`. Empty if
+        the scene has none.
+
+    Raises
+    ------
+    ValueError
+        If ``test/sparse`` has no camera for an entry.
+    """
+    synthetic_dir = Path(synthetic_dir)
+    if manifest is None:
+        manifest = json.loads((synthetic_dir / "manifest.json").read_text())
     entries = list(manifest.get("test_photos", []))
     if not entries:
         return []
@@ -573,7 +649,7 @@ def evaluate_scene(
     from relight.mesh import load_mesh
     from relight.model import RelightModel, fill_unobserved
     from relight.raycast import RayCaster
-    from relight.render import rasterize, render_image
+    from relight.render import render_image
     from relight.visibility import Visibility
 
     start = time.perf_counter()
@@ -607,7 +683,7 @@ def evaluate_scene(
     albedo_pixels: list[np.ndarray] = []
     is_lambert = isinstance(model.basis.lobes[0], Lambert)
     image_albedo = truth_albedo if is_lambert else None
-    tests = _test_photos(synthetic, manifest)
+    tests = held_out_photos(synthetic, manifest)
     if not tests:
         skipped.append("relighting: the scene has no held-out photos (synthetic.n_test_photos)")
     for entry in tests:
@@ -638,10 +714,9 @@ def evaluate_scene(
             panels.append(image * np.asarray(row[who]["scale"], dtype=np.float32))
         write_png(figures / f"{Path(view.name).stem}.png", _encode(np.concatenate(panels, 1)))
         if image_albedo is not None:
-            both, cover = rasterize(
-                mesh, view, np.concatenate([model_weights[:, 0, :], image_albedo], 1), caster
+            pixels = albedo_pixels_in_view(
+                mesh, view, mask, model_weights[:, 0, :], image_albedo, caster
             )
-            pixels = both[mask & (cover > 0.5)]
             row["albedo_image"] = _pixel_albedo_psnr(pixels)
             albedo_pixels.append(pixels)
         row["seconds"] = round(time.perf_counter() - t0, 3)

@@ -8,10 +8,12 @@ import pytest
 
 from relight import sphere
 from relight.evaluation import (
+    albedo_pixels_in_view,
     albedo_psnr,
     angular_error_deg,
     dominant_direction,
     evaluate_scene,
+    held_out_photos,
     irradiance_map,
     light_errors,
     relit_metrics,
@@ -461,3 +463,63 @@ class TestEvaluateScene:
                 tmp_path / "evaluation.json",
                 tmp_path / "figures",
             )
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("evaluation")
+class TestHeldOutHelpers:
+    def test_held_out_photos(self, scene):
+        tests = held_out_photos(scene / "synthetic")
+        assert [t["name"] for t in tests] == ["test_000.exr", "test_001.exr"]
+        for t in tests:
+            assert (t["view"].height, t["view"].width) == (128, 128)
+            assert (scene / "synthetic" / t["mask"]).is_file()
+        manifest = json.loads((scene / "synthetic" / "manifest.json").read_text())
+        given = held_out_photos(scene / "synthetic", manifest)
+        assert [t["view"].name for t in given] == [t["view"].name for t in tests]
+
+    def test_held_out_photos_none_or_unknown(self, scene):
+        manifest = json.loads((scene / "synthetic" / "manifest.json").read_text())
+        assert held_out_photos(scene / "synthetic", {**manifest, "test_photos": []}) == []
+        extra = {**manifest, "test_photos": [*manifest["test_photos"], {"name": "nothere.exr"}]}
+        with pytest.raises(ValueError, match=r"no camera for nothere\.exr"):
+            held_out_photos(scene / "synthetic", extra)
+
+    def test_albedo_pixels_match_the_report(self, scene, truth_report):
+        from relight.imageio import read_mask
+        from relight.mesh import load_mesh
+        from relight.raycast import RayCaster
+
+        mesh = load_mesh(scene / "synthetic" / "mesh.ply")
+        albedo = np.load(scene / "synthetic" / "truth.npz")["albedo"].astype(np.float64)
+        caster = RayCaster(mesh.vertices, mesh.faces)
+        rng = np.random.default_rng(3)
+        wrong = albedo * rng.uniform(0.5, 1.5, size=albedo.shape)
+        for entry, row in zip(
+            held_out_photos(scene / "synthetic"), truth_report["test_photos"], strict=True
+        ):
+            view = entry["view"]
+            mask = read_mask(scene / "synthetic" / entry["mask"], shape=(view.height, view.width))
+            pixels = albedo_pixels_in_view(mesh, view, mask, albedo, albedo, caster)
+            assert pixels.shape == (row["albedo_image"]["n_pixels"], 6)
+            np.testing.assert_array_equal(pixels[:, :3], pixels[:, 3:])
+            # the truth's columns do not depend on the estimate
+            other = albedo_pixels_in_view(mesh, view, mask, wrong, albedo, caster)
+            np.testing.assert_array_equal(other[:, 3:], pixels[:, 3:])
+            assert not np.allclose(other[:, :3], pixels[:, :3])
+            assert albedo_psnr(other[:, :3], other[:, 3:], np.ones(len(other), bool))["psnr"] < 30
+
+    def test_albedo_pixels_errors(self, scene):
+        from relight.mesh import load_mesh
+        from relight.raycast import RayCaster
+
+        mesh = load_mesh(scene / "synthetic" / "mesh.ply")
+        caster = RayCaster(mesh.vertices, mesh.faces)
+        view = held_out_photos(scene / "synthetic")[0]["view"]
+        n_v = mesh.n_vertices
+        mask = np.ones((128, 128), bool)
+        ones = np.ones((n_v, 3))
+        with pytest.raises(ValueError, match=rf"expected \({n_v}, 3\)"):
+            albedo_pixels_in_view(mesh, view, mask, ones[1:], ones, caster)
+        with pytest.raises(ValueError, match=r"expected \(128, 128\)"):
+            albedo_pixels_in_view(mesh, view, np.ones((64, 64), bool), ones, ones, caster)
