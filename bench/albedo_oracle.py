@@ -18,7 +18,9 @@ sample saw take their neighbours' albedo, as in every render of the product).
 from __future__ import annotations
 
 import argparse
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -35,29 +37,67 @@ from relight.samples import load_samples
 from relight.transport import Transport
 
 
-def oracle(base: Path) -> None:
+@dataclass(frozen=True)
+class OracleData:
+    """A finished synthetic scene's fitted samples, transport rows and true reflectance."""
+
+    names: list[str]
+    photo: np.ndarray  # (P,) photo of each transport row's sample
+    vertex: np.ndarray  # (P,)
+    y: np.ndarray  # (P, 3) linear RGB
+    kappa: np.ndarray  # (P,)
+    rows: Transport
+    mesh: Mesh
+    truth: Any  # synthetic/truth.npz
+    w_true: np.ndarray  # (V, B, 3): true Lambert albedo, then the true lobe weights
+
+
+def load(base: Path) -> OracleData:
+    """Read ``base`` (a scene's results folder); the true weights in the transport's basis.
+
+    The transport's basis is taken to be Lambert followed by the generator's lobes in order
+    (the workflow's default Phong 50 and 500 and the scenes' ``lobe_exponents``).
+    """
     data = load_samples(base / "samples" / "samples.npz")
     rows = Transport.load(base / "transport" / "transport.npz")
     if rows.sample_index is None:
         raise SystemExit(f"{base}: transport has no sample_index")
     index = rows.sample_index
-    names = [str(x) for x in data["photo_names"]]
-    photo = data["photo"][index]
-    vertex = data["vertex"][index].astype(np.intp)
-    y = data["rgb"][index].astype(np.float64)
-    kappa = data["confidence"][index].astype(np.float64)
     truth = np.load(base / "synthetic" / "truth.npz")
     mesh = load_mesh(base / "geometry" / "mesh.ply")
-    n_v, n_b, n = mesh.n_vertices, rows.n_lobes, rows.resolution
+    n_v, n_b = mesh.n_vertices, rows.n_lobes
     w_true = np.zeros((n_v, n_b, 3))
     w_true[:, 0] = truth["albedo"]
     lobes = truth["lobe_weights"]
     for b in range(1, min(n_b, lobes.shape[1] + 1)):
         w_true[:, b] = lobes[:, b - 1, None]
+    return OracleData(
+        names=[str(x) for x in data["photo_names"]],
+        photo=data["photo"][index],
+        vertex=data["vertex"][index].astype(np.intp),
+        y=data["rgb"][index].astype(np.float64),
+        kappa=data["confidence"][index].astype(np.float64),
+        rows=rows,
+        mesh=mesh,
+        truth=truth,
+        w_true=w_true,
+    )
+
+
+def true_light(base: Path, name: str, n: int) -> np.ndarray:
+    """A training photo's true environment map as the transport's octahedral map (n, n, 3)."""
+    env = read_photo(base / "synthetic" / "envmaps" / f"{Path(name).stem}.exr").pixels
+    return np.asarray(sphere.latlong_to_oct(env, n, ss=4))
+
+
+def oracle(base: Path) -> None:
+    d = load(base)
+    names, photo, vertex, y, kappa = d.names, d.photo, d.vertex, d.y, d.kappa
+    rows, mesh, truth, w_true = d.rows, d.mesh, d.truth, d.w_true
+    n_v, n_b, n = mesh.n_vertices, rows.n_lobes, rows.resolution
     a = np.zeros((len(y), n_b, 3))
     for i, sl in enumerate(photo_ranges(photo, len(names))):
-        env = read_photo(base / "synthetic" / "envmaps" / f"{Path(names[i]).stem}.exr").pixels
-        light = sphere.latlong_to_oct(env, n, ss=4)
+        light = true_light(base, names[i], n)
         a[sl] = rows.subset(sl).basis_radiance(haar2d(light.transpose(2, 0, 1)).transpose(1, 2, 0))
     used = kappa > 0
     pred = np.einsum("pbc,pbc->pc", a, w_true[vertex])
