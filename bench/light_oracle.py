@@ -1,6 +1,7 @@
 """The light the samples allow: each photo's lighting solved with the true reflectance.
 
 Usage: python bench/light_oracle.py RESULTS/SCENE [RESULTS/SCENE ...] [--configfile F]
+       [--photos K]
 
 For a finished synthetic scene (samples, transport and synthetic/ ground truth), every
 training photo's lighting is solved per channel by the inverse renderer's lighting step
@@ -11,7 +12,8 @@ per-vertex reflectance instead of the fitted one. Its dominant-direction and irr
 the samples, the forward model and the lighting prior set for the light; the script prints
 them per photo beside the fit's (``evaluation/evaluation.json``), and their medians. A photo
 with more samples than ``lighting_rows_per_texel * n^2`` is solved on a seeded random subset
-of that many, as in the fit.
+of that many, as in the fit. Each photo's line gives the seconds of its three solves (cold
+started: no previous lighting); ``--photos K`` solves the first K photos only.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import argparse
 import json
 import math
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -45,7 +48,7 @@ def inverse_block(configfile: Path | None) -> dict:
     return block
 
 
-def oracle(base: Path, block: dict) -> None:
+def oracle(base: Path, block: dict, photos: int | None = None) -> None:
     d = load(base)
     opts = options_from_config(block, n_materials=1)
     n = d.rows.resolution
@@ -59,7 +62,8 @@ def oracle(base: Path, block: dict) -> None:
         fitted = {r["name"]: r for r in json.loads(fit_path.read_text())["lights"]}
     print(f"{base.name}: lights solved under the true reflectance (n = {n}); the fit's in ()")
     errors, irradiance = [], []
-    for i, sl in enumerate(photo_ranges(d.photo, len(d.names))):
+    for i, sl in enumerate(photo_ranges(d.photo, len(d.names))[:photos]):
+        t0 = time.perf_counter()
         rows_i = np.flatnonzero(d.kappa[sl] > 0)
         if limit and rows_i.size > limit:
             rows_i = np.sort(rng.choice(rows_i, size=limit, replace=False))
@@ -77,6 +81,7 @@ def oracle(base: Path, block: dict) -> None:
                 estimate_condition=False,
             )
             light[:, :, ch] = res.light
+        seconds = time.perf_counter() - t0
         name = d.names[i]
         env = read_exr(base / "synthetic" / "envmaps" / f"{Path(name).stem}.exr")
         e = light_errors(light, env)
@@ -87,7 +92,8 @@ def oracle(base: Path, block: dict) -> None:
         shown_irr = "" if fit is None else f" ({fit['irradiance_error']:.3f})"
         print(
             f"  {name}: direction {e['direction_error_deg']:.2f}{shown} deg, "
-            f"irradiance {e['irradiance_error']:.3f}{shown_irr}",
+            f"irradiance {e['irradiance_error']:.3f}{shown_irr}; "
+            f"{len(rows_i)} rows, {seconds:.1f} s",
             flush=True,
         )
     print(
@@ -101,10 +107,11 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("scenes", type=Path, nargs="+")
     parser.add_argument("--configfile", type=Path, default=None)
+    parser.add_argument("--photos", type=int, default=None)
     args = parser.parse_args()
     block = inverse_block(args.configfile)
     for base in args.scenes:
-        oracle(base, block)
+        oracle(base, block, args.photos)
 
 
 if __name__ == "__main__":
