@@ -79,6 +79,10 @@ inverse:
   # change (kept if the objective falls): on four Mitsuba scenes +0.13 to +0.83 dB of relit
   # PSNR-H; on the 100K benchmark 1.0 dB less albedo (docs/benchmarks.md, "Eleventh session").
   extrapolation: true
+  # Relative error of the radiance of basis BRDFs sharper than the map's texels (Phong 500
+  # at n = 32): a sample's confidence is divided by 1 + (this x that radiance / the
+  # residuals' robust scale)^2. 0: the confidences as the samples stage set them.
+  unresolved_error: 0.0
   seed: 0
   # Lighting QP: Laplacian weight (relative to max diag), robust loss, solver limits.
   smoothness: 1.0e-3

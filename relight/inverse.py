@@ -137,6 +137,19 @@ class InverseOptions:
         samples) stays below this for two outer iterations in a row is dropped: its weights
         are fixed at 0 and its transport rows are no longer read. 0 keeps every lobe. Lambert
         is never dropped.
+    unresolved_error : float
+        Relative error ``alpha`` of the radiance that the ``unresolved_lobes`` predict: the
+        transport at n misplaces the highlights of lobes sharper than its texels, so in the
+        blending step (B1, which sets each vertex's albedo) a sample's weight is divided by
+        ``1 + (alpha s / tau)^2``, with ``s`` that radiance under the current lights and
+        reflectance (per channel) and ``tau`` the residuals' robust scale (1.4826 x their
+        median absolute value over the used samples, per channel; at least the smoothed-L1
+        epsilon), recomputed with every IRLS reweighting. The lighting step, the materials
+        (B2) and the objective keep the samples' own weights. 0 (the default) divides by 1.
+    unresolved_lobes : tuple of int
+        Indices of the basis BRDFs that ``unresolved_error`` applies to (never 0, Lambert);
+        :func:`run_relight` fills them in from the basis and the map resolution
+        (:func:`relight.mapres.unresolved_lobes`) when they are not given.
     """
 
     n_materials: int = 3
@@ -155,6 +168,8 @@ class InverseOptions:
     max_albedo_ratio: float = 100.0
     drop_lobe_share: float = 1e-4
     extrapolation: bool = False
+    unresolved_error: float = 0.0
+    unresolved_lobes: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         if isinstance(self.lighting, dict):
@@ -179,6 +194,7 @@ class InverseOptions:
             "min_irradiance",
             "max_albedo_ratio",
             "drop_lobe_share",
+            "unresolved_error",
         ):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float):
@@ -205,6 +221,15 @@ class InverseOptions:
         for name in ("chroma_weighted", "extrapolation"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name}={getattr(self, name)!r} but expected a bool")
+        lobes = self.unresolved_lobes
+        if not isinstance(lobes, list | tuple) or any(
+            isinstance(b, bool) or not isinstance(b, int) or b < 1 for b in lobes
+        ):
+            raise ValueError(
+                f"unresolved_lobes={lobes!r} but expected a sequence of basis indices >= 1 "
+                "(0 is Lambert)"
+            )
+        self.unresolved_lobes = tuple(sorted({int(b) for b in lobes}))
 
 
 def options_from_config(inverse: dict[str, Any], n_materials: int) -> InverseOptions:
@@ -502,6 +527,11 @@ def _prepare(transport: Transport, samples: SampleSet, opts: InverseOptions) -> 
     n = transport.resolution
     n_v = samples.n_vertices
     n_i = samples.n_photos
+    if opts.unresolved_lobes and max(opts.unresolved_lobes) >= transport.n_lobes:
+        raise ValueError(
+            f"unresolved_lobes={opts.unresolved_lobes} but the transport has "
+            f"{transport.n_lobes} basis BRDFs (indices 1..{transport.n_lobes - 1})"
+        )
     kappa = samples.confidence.astype(np.float64)
     used = kappa > 0
     if not used.any():
@@ -679,6 +709,11 @@ def _invert(
             seconds[key] += resume.seconds.get(key, 0.0)
     weights_pc = np.zeros((p_total, 3))
     a = np.zeros((p_total, n_b, 3), dtype=np.float32)
+    # B1's weights (options.unresolved_error): kappa times the unresolved lobes' model-error
+    # factor times the IRLS weight, per channel; set with every reweighting.
+    unresolved = np.array(opts.unresolved_lobes, dtype=np.intp)
+    model_error = opts.unresolved_error > 0 and unresolved.size > 0
+    weights_b1 = np.zeros((p_total, 3)) if model_error else weights_pc
 
     def residual(sl: slice, w_: Float64Array) -> Float64Array:
         """Prediction minus observation (m, 3) of one photo's samples."""
@@ -694,13 +729,29 @@ def _invert(
             sq_ += float(np.sum((r_[used[sl_]]) ** 2))
         return total, sq_
 
+    def model_error_factor(w_: Float64Array) -> npt.NDArray[np.float32]:
+        """1 / (1 + (alpha s / tau)^2) per sample and channel (options.unresolved_error)."""
+        s_ = np.zeros((p_total, 3), dtype=np.float32)
+        r_ = np.zeros((p_total, 3), dtype=np.float32)
+        for sl_ in ranges:
+            s_[sl_] = np.einsum(
+                "pbc,pbc->pc", a[sl_][:, unresolved], w_[vertex[sl_]][:, unresolved]
+            )
+            r_[sl_] = np.abs(residual(sl_, w_))
+        floor = opts.lighting.l1_epsilon * np.median(np.abs(y[used]), axis=0)
+        tau = np.maximum(1.4826 * np.median(r_[used], axis=0), floor)
+        return np.asarray(1.0 / (1.0 + (opts.unresolved_error * s_ / tau) ** 2), np.float32)
+
     def reweight(w_: Float64Array) -> None:
         """Every sample's confidence times the IRLS weight of its current residual."""
+        factor = model_error_factor(w_) if model_error else None
 
         def one(i_: int) -> None:
             sl = ranges[i_]
             omega, _ = _irls_all(residual(sl, w_), kappa[sl], y[sl], opts.lighting)
             weights_pc[sl] = kappa[sl, None] * omega
+            if factor is not None:
+                weights_b1[sl] = weights_pc[sl] * factor[sl]
 
         _map_tasks(one, range(n_i), workers)
 
@@ -806,7 +857,7 @@ def _invert(
             t0 = time.perf_counter()
             c_start, beta_start = c, beta
             blend = refl.solve_blending(
-                a, y, weights_pc, vertex, c, n_v, l1=opts.blend_l1, beta0=beta, workers=workers
+                a, y, weights_b1, vertex, c, n_v, l1=opts.blend_l1, beta0=beta, workers=workers
             )
             beta = blend.beta
             step_seconds["blending"] += time.perf_counter() - t0
@@ -1042,6 +1093,17 @@ def run_relight(
         n_vertices=mesh_.n_vertices,
         n_photos=len(present),
     )
+    if options.unresolved_error > 0 and not options.unresolved_lobes:
+        from relight.mapres import unresolved_lobes
+
+        lobes = unresolved_lobes(basis, rows.resolution)
+        log.info(
+            "inverse: unresolved_error %g applies to %s (sharper than the texels at n = %d)",
+            options.unresolved_error,
+            ", ".join(basis.names[b] for b in lobes) or "no basis BRDF",
+            rows.resolution,
+        )
+        options = replace(options, unresolved_lobes=lobes)
     result = invert(rows, sample_set, options)
     kept = [names[i] for i in present]
     model = RelightModel(

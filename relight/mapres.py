@@ -45,6 +45,7 @@ __all__ = [
     "ResolutionChoice",
     "resolution_for_sigma",
     "resolve_resolution",
+    "unresolved_lobes",
 ]
 
 #: The value of ``visibility.resolution`` that asks for :func:`resolve_resolution`'s rule.
@@ -213,4 +214,39 @@ def resolve_resolution(
             f"{math.degrees(math.sqrt(4 * math.pi) / n):.1f} deg for the sharpest lobe "
             f"{name} (sigma {math.degrees(sigma):.1f} deg)"
         ),
+    )
+
+
+def unresolved_lobes(basis: BRDFBasis, n: int) -> tuple[int, ...]:
+    """Indices of the basis lobes sharper than the texels of an n x n map.
+
+    Parameters
+    ----------
+    basis : BRDFBasis
+        The scene's basis BRDFs.
+    n : int
+        Side of the octahedral map (>= 1).
+
+    Returns
+    -------
+    tuple of int
+        Every ``b`` whose lobe's angular standard deviation ``sigma`` is below the mean texel
+        width ``sqrt(4 pi) / n`` (:func:`resolution_for_sigma` would ask for more than n); the
+        transport at n misplaces their highlights (Phong 500 at n = 32: 39.5 dB against 50.0
+        at 64, the module's table). Lambert and lobes without a support are never listed.
+
+    Raises
+    ------
+    ValueError
+        If ``basis`` is not a BRDFBasis or ``n`` not a positive integer.
+    """
+    if not isinstance(basis, BRDFBasis):
+        raise ValueError(f"basis={basis!r} but expected a BRDFBasis")
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ValueError(f"{n=} but expected a positive integer")
+    width = math.sqrt(4 * math.pi) / n
+    return tuple(
+        b
+        for b, lobe in enumerate(basis.lobes)
+        if (support := lobe.support(_CUT)) is not None and support.sigma < width
     )

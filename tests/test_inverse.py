@@ -411,6 +411,66 @@ class TestInvert:
         with pytest.raises(ValueError, match="threads"):
             InverseOptions(threads=-1)
 
+    def test_unresolved_error_weighs_the_blending_step_only(self, problem):
+        """A planted error in the sharp lobe's radiance: the option gives a better albedo.
+
+        The truth's second material gets Phong 500 (lobe 2), and each sample's Phong 500
+        radiance is scaled by a random factor (1 + 0.8 N(0, 1), at least 0), as a transport
+        that misplaces its highlights would. Measured over 10 iterations: albedo 20.41 dB
+        without the option, 21.49 with ``unresolved_error`` 1 (21.41 at 0.3, 21.65 at 3). The
+        first iteration's lighting step comes before any blending step, so its lights are
+        the same (up to the gauge's scale); the blending weights are not.
+        """
+        t: Transport = problem["transport"]
+        s: SampleSet = problem["samples"]
+        w_true = problem["w_true"].copy()
+        shiny = w_true[:, 0, 2] > w_true[:, 0, 0]  # the blue material
+        w_true[shiny, 2] = 0.3 * w_true[shiny, 0].mean(1, keepdims=True) / w_true[shiny, 0].mean()
+        rng = np.random.default_rng(5)
+        rgb = np.zeros_like(s.rgb)
+        for i, sl in enumerate(photo_ranges(s.photo, s.n_photos)):
+            hat = haar2d(problem["lights"][i].transpose(2, 0, 1)).transpose(1, 2, 0)
+            a = t.subset(sl).basis_radiance(hat)
+            w = w_true[s.vertex[sl]]
+            sharp = a[:, 2] * w[:, 2]
+            rgb[sl] = np.einsum("pbc,pbc->pc", a[:, :2], w[:, :2]) + sharp * np.maximum(
+                0.0, 1 + 0.8 * rng.normal(size=(len(sharp), 1))
+            )
+        bad = dataclasses.replace(s, rgb=rgb)
+
+        def fit(alpha, iterations=10, lobes=(2,)):
+            opts = InverseOptions(
+                n_materials=2,
+                max_iterations=iterations,
+                unresolved_error=alpha,
+                unresolved_lobes=lobes,
+            )
+            return invert(t, bad, opts)
+
+        plain, weighted = fit(0.0), fit(1.0)
+        score = [psnr_hdr(r.weights[:, 0], w_true[:, 0], scale=True) for r in (plain, weighted)]
+        assert score[1] > score[0] + 0.5, score
+        first = [fit(alpha, iterations=1) for alpha in (0.0, 1.0)]
+        # the same lighting solves, before the gauge (set from the blending weights) scales them
+        raw = [r.light * np.asarray(r.gauge["light_scale_applied"]) for r in first]
+        np.testing.assert_allclose(raw[0], raw[1], rtol=1e-12, atol=0)
+        assert not np.allclose(first[0].beta, first[1].beta)
+        # with no lobe listed the option changes nothing
+        none = fit(1.0, iterations=2, lobes=())
+        np.testing.assert_array_equal(none.weights, fit(0.0, iterations=2).weights)
+
+    def test_unresolved_error_options_are_checked(self, problem):
+        for bad in (-0.1, float("nan"), "1", True):
+            with pytest.raises(ValueError, match="unresolved_error"):
+                InverseOptions(unresolved_error=bad)
+        for lobes in ((0,), (1, -1), (1.5,), "2", (True,)):
+            with pytest.raises(ValueError, match="unresolved_lobes"):
+                InverseOptions(unresolved_lobes=lobes)
+        assert InverseOptions(unresolved_lobes=[2, 1, 2]).unresolved_lobes == (1, 2)
+        opts = InverseOptions(n_materials=2, max_iterations=1, unresolved_lobes=(3,))
+        with pytest.raises(ValueError, match=r"unresolved_lobes=\(3,\) but the transport has 3"):
+            invert(problem["transport"], problem["samples"], opts)
+
     def test_rejects_mismatched_inputs(self, problem):
         s: SampleSet = problem["samples"]
         small = SampleSet(

@@ -11,6 +11,7 @@ from relight.mapres import (
     MIN_RESOLUTION,
     resolution_for_sigma,
     resolve_resolution,
+    unresolved_lobes,
 )
 from relight.model import basis_from_config
 
@@ -125,3 +126,36 @@ class TestResolutionCap:
     def test_bad_cap(self, cap):
         with pytest.raises(ValueError, match=r"max_resolution=.* but expected 16, 32 or 64"):
             resolve_resolution(AUTO, _phong(50), max_resolution=cap)
+
+
+class TestUnresolvedLobes:
+    """The lobes sharper than the texels of an n x n map (``inverse.unresolved_error``)."""
+
+    def test_default_basis(self):
+        # Phong 50: sigma 8.1 deg; Phong 500: 2.6 deg; texels 25.4, 12.7, 6.3, 3.2 deg
+        basis = _phong(50, 500)
+        assert unresolved_lobes(basis, 8) == (1, 2)
+        assert unresolved_lobes(basis, 16) == (1, 2)
+        assert unresolved_lobes(basis, 32) == (2,)
+        assert unresolved_lobes(basis, 64) == (2,)
+        assert unresolved_lobes(basis, 128) == ()
+
+    def test_order_and_lambert(self):
+        assert unresolved_lobes(BRDFBasis((Lambert(), Phong(500.0), Phong(50.0))), 32) == (1,)
+        assert unresolved_lobes(_phong(), 2) == ()  # Lambert is never listed
+
+    def test_agrees_with_the_texel_width(self):
+        for e in (10.0, 50.0, 200.0, 500.0, 5000.0):
+            sigma = Phong(e).support(1e-3).sigma
+            for n in (8, 16, 32, 64):
+                listed = unresolved_lobes(_phong(e), n) == (1,)
+                assert listed == (sigma < math.sqrt(4 * math.pi) / n), (e, n)
+
+    @pytest.mark.parametrize("n", [0, -32, 32.0, True, "32"])
+    def test_bad_resolution(self, n):
+        with pytest.raises(ValueError, match="expected a positive integer"):
+            unresolved_lobes(_phong(50), n)
+
+    def test_bad_basis(self):
+        with pytest.raises(ValueError, match="expected a BRDFBasis"):
+            unresolved_lobes([Lambert(), Phong(50.0)], 32)

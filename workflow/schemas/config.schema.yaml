@@ -227,6 +227,14 @@ properties:
           outer iterations is dropped (weights fixed at 0, its transport rows no longer read);
           0 keeps every lobe.
         default: 1.0e-4
+      unresolved_error:
+        type: number
+        minimum: 0
+        description: >
+          Relative error of the radiance predicted by the basis BRDFs sharper than the map's
+          texels; a sample's confidence is divided by 1 + (this x that radiance / the
+          residuals' robust scale)^2 at every reweighting. 0 leaves the confidences alone.
+        default: 0.0
       extrapolation:
         type: boolean
         description: >
