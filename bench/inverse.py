@@ -3,7 +3,8 @@
 Usage: python bench/inverse.py [--materials 6] [--iterations N] [--noise 0.01] [--cache DIR]
        [--specular-fraction 0,0.05] [--irls l1] [--irls-iterations 2]
        [--reweighted-smoothness first_pass]
-       [--gram-precision float32] [--threads N] [--oracle-lighting 1e-3,1e-4,1e-5]
+       [--gram-precision float32] [--unresolved-error 0.5] [--threads N]
+       [--oracle-lighting 1e-3,1e-4,1e-5]
        [--oracle-reflectance 14] [--no-extrapolation]
        (and the options of --help)
 
@@ -60,6 +61,7 @@ from relight.inverse import (
     invert,
     options_from_config,
     photo_ranges,
+    with_unresolved_lobes,
 )
 from relight.lighting import LightingOptions, solve_lighting
 from relight.logs import configure
@@ -281,6 +283,7 @@ def main() -> None:
         "--reweighted-smoothness", choices=("first_pass", "each_pass"), default=None
     )
     parser.add_argument("--gram-precision", choices=("float32", "float64"), default=None)
+    parser.add_argument("--unresolved-error", type=float, default=None)
     parser.add_argument("--threads", type=int, default=None, help="default: every core")
     parser.add_argument(
         "--oracle-lighting",
@@ -380,6 +383,9 @@ def main() -> None:
         opts.lighting = replace(opts.lighting, smoothness=args.smoothness)
     if args.smoothness_grid is not None:
         opts.lighting = replace(opts.lighting, smoothness_grid=args.smoothness_grid)
+    if args.unresolved_error is not None:
+        opts.unresolved_error = args.unresolved_error
+    opts = with_unresolved_lobes(opts, b, n)
     if args.oracle_lighting:
         oracle_lighting(transport, samples, w_true, clean, rgb, opts, args.oracle_lighting)
         return

@@ -60,6 +60,7 @@ __all__ = [
     "options_from_config",
     "photo_ranges",
     "run_relight",
+    "with_unresolved_lobes",
 ]
 
 log = logging.getLogger(__name__)
@@ -1041,6 +1042,27 @@ def _invert(
     )
 
 
+def with_unresolved_lobes(options: InverseOptions, basis: BRDFBasis, n: int) -> InverseOptions:
+    """``options`` with ``unresolved_lobes`` filled in from the basis and the map side n.
+
+    With ``unresolved_error > 0`` and no lobes given, they are the basis BRDFs sharper than
+    the texels at n (:func:`relight.mapres.unresolved_lobes`; logged); otherwise ``options``
+    is returned as it is.
+    """
+    if options.unresolved_error <= 0 or options.unresolved_lobes:
+        return options
+    from relight.mapres import unresolved_lobes
+
+    lobes = unresolved_lobes(basis, n)
+    log.info(
+        "inverse: unresolved_error %g applies to %s (sharper than the texels at n = %d)",
+        options.unresolved_error,
+        ", ".join(basis.names[b] for b in lobes) or "no basis BRDF",
+        n,
+    )
+    return replace(options, unresolved_lobes=lobes)
+
+
 def run_relight(
     *,
     mesh: str | Path,
@@ -1093,18 +1115,7 @@ def run_relight(
         n_vertices=mesh_.n_vertices,
         n_photos=len(present),
     )
-    if options.unresolved_error > 0 and not options.unresolved_lobes:
-        from relight.mapres import unresolved_lobes
-
-        lobes = unresolved_lobes(basis, rows.resolution)
-        log.info(
-            "inverse: unresolved_error %g applies to %s (sharper than the texels at n = %d)",
-            options.unresolved_error,
-            ", ".join(basis.names[b] for b in lobes) or "no basis BRDF",
-            rows.resolution,
-        )
-        options = replace(options, unresolved_lobes=lobes)
-    result = invert(rows, sample_set, options)
+    result = invert(rows, sample_set, with_unresolved_lobes(options, basis, rows.resolution))
     kept = [names[i] for i in present]
     model = RelightModel(
         light=result.light,

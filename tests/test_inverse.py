@@ -17,6 +17,7 @@ from relight.inverse import (
     invert,
     options_from_config,
     photo_ranges,
+    with_unresolved_lobes,
 )
 from relight.lighting import IRLS, LightingOptions, robust_loss, solve_lighting
 from relight.metrics import psnr_hdr
@@ -467,6 +468,14 @@ class TestInvert:
             with pytest.raises(ValueError, match="unresolved_lobes"):
                 InverseOptions(unresolved_lobes=lobes)
         assert InverseOptions(unresolved_lobes=[2, 1, 2]).unresolved_lobes == (1, 2)
+        # filled in from the basis (Lambert, Phong 50, Phong 500) and n only when switched on
+        on = InverseOptions(unresolved_error=0.5)
+        assert with_unresolved_lobes(on, default_basis(), 32).unresolved_lobes == (2,)
+        assert with_unresolved_lobes(on, default_basis(), 16).unresolved_lobes == (1, 2)
+        given = InverseOptions(unresolved_error=0.5, unresolved_lobes=(1,))
+        assert with_unresolved_lobes(given, default_basis(), 32) is given
+        off = InverseOptions()
+        assert with_unresolved_lobes(off, default_basis(), 32) is off
         opts = InverseOptions(n_materials=2, max_iterations=1, unresolved_lobes=(3,))
         with pytest.raises(ValueError, match=r"unresolved_lobes=\(3,\) but the transport has 3"):
             invert(problem["transport"], problem["samples"], opts)
