@@ -80,8 +80,11 @@ inverse:
   # PSNR-H; on the 100K benchmark 1.0 dB less albedo (docs/benchmarks.md, "Eleventh session").
   extrapolation: true
   # Relative error of the radiance of basis BRDFs sharper than the map's texels (Phong 500
-  # at n = 32): a sample's confidence is divided by 1 + (this x that radiance / the
-  # residuals' robust scale)^2. 0: the confidences as the samples stage set them.
+  # at n = 32): in the blending step a sample's weight is divided by 1 + (this x that
+  # radiance / the residuals' robust scale)^2. 0.5 gave +2.0 to +3.0 dB of albedo in the
+  # images of three glossy Mitsuba scenes, but on the 100K benchmark (the model's own
+  # predictions) the objective rose from iteration 8 (docs/benchmarks.md, "Fourteenth
+  # session"). 0: the samples' own weights.
   unresolved_error: 0.0
   seed: 0
   # Lighting QP: Laplacian weight (relative to max diag), robust loss, solver limits.

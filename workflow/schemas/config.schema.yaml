@@ -232,8 +232,9 @@ properties:
         minimum: 0
         description: >
           Relative error of the radiance predicted by the basis BRDFs sharper than the map's
-          texels; a sample's confidence is divided by 1 + (this x that radiance / the
-          residuals' robust scale)^2 at every reweighting. 0 leaves the confidences alone.
+          texels; in the blending step (per-vertex albedo) a sample's weight is divided by
+          1 + (this x that radiance / the residuals' robust scale)^2 at every reweighting. 0
+          leaves the weights alone.
         default: 0.0
       extrapolation:
         type: boolean
