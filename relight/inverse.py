@@ -447,8 +447,9 @@ def invert(
     Raises
     ------
     ValueError
-        If the transport and samples disagree in size, no sample has positive confidence, or
-        a photo has none (its lighting would be undetermined; drop it first).
+        If the transport and samples disagree in size, no sample has positive confidence, a
+        photo has none (its lighting would be undetermined; drop it first), or
+        ``options.unresolved_lobes`` names a basis BRDF the transport does not have.
     """
     opts = InverseOptions() if options is None else options
     setup = _prepare(transport, samples, opts)
@@ -1115,7 +1116,9 @@ def run_relight(
         n_vertices=mesh_.n_vertices,
         n_photos=len(present),
     )
-    result = invert(rows, sample_set, with_unresolved_lobes(options, basis, rows.resolution))
+    # metrics.json records the lobes that unresolved_error applied to
+    options = with_unresolved_lobes(options, basis, rows.resolution)
+    result = invert(rows, sample_set, options)
     kept = [names[i] for i in present]
     model = RelightModel(
         light=result.light,
