@@ -231,9 +231,11 @@ def unresolved_lobes(basis: BRDFBasis, n: int) -> tuple[int, ...]:
     -------
     tuple of int
         Every ``b`` whose lobe's angular standard deviation ``sigma`` is below the mean texel
-        width ``sqrt(4 pi) / n`` (:func:`resolution_for_sigma` would ask for more than n); the
-        transport at n misplaces their highlights (Phong 500 at n = 32: 39.5 dB against 50.0
-        at 64, the module's table). Lambert and lobes without a support are never listed.
+        width ``sqrt(4 pi) / n``, so that the transport at n misplaces its highlights (Phong
+        500 at n = 32: 39.5 dB against 50.0 at 64, the module's table). Phong 500 stays listed
+        at n = 64 (texels of 3.2 degrees, sigma 2.6), the largest n that
+        :func:`resolution_for_sigma` picks. Lambert and lobes without a support are never
+        listed.
 
     Raises
     ------
