@@ -34,7 +34,7 @@ from albedo_oracle import load
 
 from relight.evaluation import light_errors
 from relight.imageio import read_exr
-from relight.inverse import options_from_config, photo_ranges
+from relight.inverse import _lighting_subset, options_from_config, photo_ranges
 from relight.lighting import solve_lighting
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -64,9 +64,7 @@ def oracle(base: Path, block: dict, photos: int | None = None) -> None:
     errors, irradiance = [], []
     for i, sl in enumerate(photo_ranges(d.photo, len(d.names))[:photos]):
         t0 = time.perf_counter()
-        rows_i = np.flatnonzero(d.kappa[sl] > 0)
-        if limit and rows_i.size > limit:
-            rows_i = np.sort(rng.choice(rows_i, size=limit, replace=False))
+        rows_i = _lighting_subset(d.kappa[sl], limit, rng)  # the fit's rule
         t = d.rows.subset(sl).subset(rows_i)
         w = d.w_true[d.vertex[sl][rows_i]].astype(np.float32)
         light = np.zeros((n, n, 3))
