@@ -420,6 +420,19 @@ def main() -> None:
         ("transport + inverse", f"{t_transport + t_inverse:.1f} s"),
         ("outer iterations (converged)", f"{result.iterations} ({result.converged})"),
         ("final RMSE / noise RMS", f"{result.history[-1]['rmse']:.4g} / {noise_rms:.4g}"),
+    ]
+    if result.unresolved:  # the returned model's RMSE, after the unresolved lobes' step
+        counts = np.bincount(samples.photo[samples.confidence > 0], minlength=n_photos)
+        after = float(np.sqrt(counts @ (result.photo_rmse**2).mean(axis=1) / counts.sum()))
+        step = result.unresolved
+        rows += [
+            (
+                "unresolved lobes' blending step (lobes; seconds)",
+                f"{step['lobes']}; {step['seconds']:.1f} s",
+            ),
+            ("RMSE after it", f"{after:.4g}"),
+        ]
+    rows += [
         ("albedo PSNR (per-channel scale)", f"{albedo:.2f} dB"),
         ("peak resident memory", f"{peak_gib:.1f} GiB"),
     ]

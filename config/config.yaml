@@ -80,12 +80,12 @@ inverse:
   # PSNR-H; on the 100K benchmark 1.0 dB less albedo (docs/benchmarks.md, "Eleventh session").
   extrapolation: true
   # Relative error of the radiance of basis BRDFs sharper than the map's texels (Phong 500
-  # at n = 32): in the blending step a sample's weight is divided by 1 + (this x that
-  # radiance / the residuals' robust scale)^2. 0.5 gave +2.0 to +3.0 dB of albedo in the
-  # images of three glossy Mitsuba scenes, but on the 100K benchmark (the model's own
-  # predictions) the objective rose from iteration 8 (docs/benchmarks.md, "Fourteenth
-  # session"). 0: the samples' own weights.
-  unresolved_error: 0.0
+  # at n = 32): after the alternation, one more blending step (lights and materials fixed)
+  # divides a sample's weight by 1 + (this x that radiance / the residuals' robust scale)^2.
+  # 0.5: +1.3 to +1.8 dB of albedo in the images of the glossy Mitsuba scenes, eval_glossy's
+  # worst held-out view 29.69 -> 31.32 dB, +2.7 dB of albedo on the 100K benchmark, in
+  # under 2 s (docs/benchmarks.md, "Fifteenth session"). 0 skips the step.
+  unresolved_error: 0.5
   seed: 0
   # Lighting QP: Laplacian weight (relative to max diag), robust loss, solver limits.
   smoothness: 1.0e-3

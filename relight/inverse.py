@@ -139,14 +139,17 @@ class InverseOptions:
         are fixed at 0 and its transport rows are no longer read. 0 keeps every lobe. Lambert
         is never dropped.
     unresolved_error : float
-        Relative error ``alpha`` of the radiance that the ``unresolved_lobes`` predict: the
-        transport at n misplaces the highlights of lobes sharper than its texels, so in the
-        blending step (B1, which sets each vertex's albedo) a sample's weight is divided by
-        ``1 + (alpha s / tau)^2``, with ``s`` that radiance under the current lights and
-        reflectance (per channel) and ``tau`` the residuals' robust scale (1.4826 x their
-        median absolute value over the used samples, per channel; at least the smoothed-L1
-        epsilon), recomputed with every IRLS reweighting. The lighting step, the materials
-        (B2) and the objective keep the samples' own weights. 0 (the default) divides by 1.
+        Relative error ``alpha`` of the radiance that the ``unresolved_lobes`` predict. The
+        transport at n misplaces the highlights of lobes sharper than its texels, so after the
+        alternation one more blending step (B1, which sets each vertex's albedo), with the
+        lights and materials fixed, divides each sample's weight by ``1 + (alpha s / tau)^2``:
+        ``s`` is that radiance under the converged lights and reflectance (per channel), and
+        ``tau`` the residuals' robust scale (1.4826 x their median absolute value over the
+        used samples, per channel; at least the smoothed-L1 epsilon). The factor is fixed for
+        the step's ``material_iterations`` IRLS rounds. The alternation itself, its lights and
+        materials and its history are those of a fit without the option. The step is skipped
+        when every unresolved lobe has been dropped (``drop_lobe_share``). 0 (the default)
+        skips it.
     unresolved_lobes : tuple of int
         Indices of the basis BRDFs that ``unresolved_error`` applies to (never 0, Lambert);
         :func:`run_relight` fills them in from the basis and the map resolution
@@ -340,6 +343,10 @@ class InverseResult:
     start : dict
         With several ``options.specular_fraction`` values: each one, its first iteration's
         robust objective and seconds, and the one chosen; empty otherwise.
+    unresolved : dict
+        The final blending step of ``options.unresolved_error``: ``alpha``, ``lobes``, the
+        robust objective (the samples' own weights) before and after it, and its seconds;
+        empty where it did not run.
     """
 
     light: Float64Array
@@ -360,6 +367,7 @@ class InverseResult:
     lobes_below: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.intp))
     extrapolation_step: float = 1.0
     start: dict[str, Any] = field(default_factory=dict)
+    unresolved: dict[str, Any] = field(default_factory=dict)
 
 
 def photo_ranges(photo: np.ndarray, n_photos: int) -> list[slice]:
@@ -458,7 +466,13 @@ def invert(
         result = _invert(transport, samples, opts, setup, progress=progress)
         return _with_setup_seconds(result, setup)
     probes = [
-        _invert(transport, samples, replace(opts, specular_fraction=f, max_iterations=1), setup)
+        _invert(
+            transport,
+            samples,
+            replace(opts, specular_fraction=f, max_iterations=1),
+            setup,
+            final_step=opts.max_iterations == 1,
+        )
         for f in starts
     ]
     objectives = [r.history[-1]["objective"] for r in probes]
@@ -640,8 +654,12 @@ def _invert(
     *,
     progress: Callable[[dict[str, Any]], None] | None = None,
     resume: InverseResult | None = None,
+    final_step: bool = True,
 ) -> InverseResult:
     """:func:`invert` from one start; ``resume``: go on from that result's iterations.
+
+    ``final_step``: run the blending step of ``options.unresolved_error`` after the
+    alternation (a start that another fit goes on from does not).
 
     Going on takes the result's lights, materials, blending weights, history, gauge, lobes in
     use and lobe-drop counts, so the iterations that follow are those of an unbroken run.
@@ -711,11 +729,6 @@ def _invert(
             seconds[key] += resume.seconds.get(key, 0.0)
     weights_pc = np.zeros((p_total, 3))
     a = np.zeros((p_total, n_b, 3), dtype=np.float32)
-    # B1's weights (options.unresolved_error): kappa times the unresolved lobes' model-error
-    # factor times the IRLS weight, per channel; set with every reweighting.
-    unresolved = np.array(opts.unresolved_lobes, dtype=np.intp)
-    model_error = opts.unresolved_error > 0 and unresolved.size > 0
-    weights_b1 = np.zeros((p_total, 3)) if model_error else weights_pc
 
     def residual(sl: slice, w_: Float64Array) -> Float64Array:
         """Prediction minus observation (m, 3) of one photo's samples."""
@@ -731,14 +744,12 @@ def _invert(
             sq_ += float(np.sum((r_[used[sl_]]) ** 2))
         return total, sq_
 
-    def model_error_factor(w_: Float64Array) -> npt.NDArray[np.float32]:
+    def model_error_factor(w_: Float64Array, lobes: np.ndarray) -> npt.NDArray[np.float32]:
         """1 / (1 + (alpha s / tau)^2) per sample and channel (options.unresolved_error)."""
         s_ = np.zeros((p_total, 3), dtype=np.float32)
         r_ = np.zeros((p_total, 3), dtype=np.float32)
         for sl_ in ranges:
-            s_[sl_] = np.einsum(
-                "pbc,pbc->pc", a[sl_][:, unresolved], w_[vertex[sl_]][:, unresolved]
-            )
+            s_[sl_] = np.einsum("pbc,pbc->pc", a[sl_][:, lobes], w_[vertex[sl_]][:, lobes])
             r_[sl_] = np.abs(residual(sl_, w_))
         floor = opts.lighting.l1_epsilon * np.median(np.abs(y[used]), axis=0)
         tau = np.maximum(1.4826 * np.median(r_[used], axis=0), floor)
@@ -746,14 +757,11 @@ def _invert(
 
     def reweight(w_: Float64Array) -> None:
         """Every sample's confidence times the IRLS weight of its current residual."""
-        factor = model_error_factor(w_) if model_error else None
 
         def one(i_: int) -> None:
             sl = ranges[i_]
             omega, _ = _irls_all(residual(sl, w_), kappa[sl], y[sl], opts.lighting)
             weights_pc[sl] = kappa[sl, None] * omega
-            if factor is not None:
-                weights_b1[sl] = weights_pc[sl] * factor[sl]
 
         _map_tasks(one, range(n_i), workers)
 
@@ -859,7 +867,7 @@ def _invert(
             t0 = time.perf_counter()
             c_start, beta_start = c, beta
             blend = refl.solve_blending(
-                a, y, weights_b1, vertex, c, n_v, l1=opts.blend_l1, beta0=beta, workers=workers
+                a, y, weights_pc, vertex, c, n_v, l1=opts.blend_l1, beta0=beta, workers=workers
             )
             beta = blend.beta
             step_seconds["blending"] += time.perf_counter() - t0
@@ -968,6 +976,47 @@ def _invert(
                 )
         previous = objective
 
+    # ---- the unresolved lobes' blending step (options.unresolved_error) -------------------
+    unresolved_step: dict[str, Any] = {}
+    in_use = np.intersect1d(np.array(opts.unresolved_lobes, dtype=np.intp), active)
+    if final_step and opts.unresolved_error > 0 and in_use.size:
+        t0 = time.perf_counter()
+        w = refl.vertex_weights(beta, c)
+        factor = model_error_factor(w, in_use)  # fixed for the step's IRLS rounds
+        objective_before, _ = robust(w)
+        for _ in range(opts.material_iterations):
+            reweight(refl.vertex_weights(beta, c))
+            beta = refl.solve_blending(
+                a,
+                y,
+                weights_pc * factor,
+                vertex,
+                c,
+                n_v,
+                l1=opts.blend_l1,
+                beta0=beta,
+                workers=workers,
+            ).beta
+        objective_after, _ = robust(refl.vertex_weights(beta, c))
+        elapsed = time.perf_counter() - t0
+        seconds["blending"] += elapsed
+        unresolved_step = {
+            "alpha": opts.unresolved_error,
+            "lobes": [int(b) for b in in_use],
+            "objective_before": objective_before,
+            "objective_after": objective_after,
+            "seconds": round(elapsed, 3),
+        }
+        log.info(
+            "inverse: blending step for the unresolved lobes %s (alpha %g): robust objective "
+            "%.6g -> %.6g, %.1f s",
+            unresolved_step["lobes"],
+            opts.unresolved_error,
+            objective_before,
+            objective_after,
+            elapsed,
+        )
+
     # The final gauge over the vertices that end up fitted (the loop's set can be larger: a
     # vertex whose blending weights all went to 0 is no longer observed).
     fitted = observed & (beta > 0).any(axis=1)
@@ -1040,6 +1089,7 @@ def _invert(
         lobes_dropped=lobes_dropped,
         lobes_below=below,
         extrapolation_step=step,
+        unresolved=unresolved_step,
     )
 
 
@@ -1174,6 +1224,7 @@ def run_relight(
             {**d, "names": [basis.names[b] for b in d["lobes"]]} for d in result.lobes_dropped
         ],
         "start": result.start,
+        "unresolved_step": result.unresolved,
         "seconds": {k: round(v, 3) for k, v in result.seconds.items()},
         "options": _options_dict(options),
     }

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 
 import numpy as np
 import pytest
@@ -412,15 +413,15 @@ class TestInvert:
         with pytest.raises(ValueError, match="threads"):
             InverseOptions(threads=-1)
 
-    def test_unresolved_error_weighs_the_blending_step_only(self, problem):
+    def test_unresolved_error_reweighs_a_final_blending_step(self, problem):
         """A planted error in the sharp lobe's radiance: the option gives a better albedo.
 
         The truth's second material gets Phong 500 (lobe 2), and each sample's Phong 500
         radiance is scaled by a random factor (1 + 0.8 N(0, 1), at least 0), as a transport
         that misplaces its highlights would. Measured over 10 iterations: albedo 20.41 dB
-        without the option, 21.49 with ``unresolved_error`` 1 (21.41 at 0.3, 21.65 at 3). The
-        first iteration's lighting step comes before any blending step, so its lights are
-        the same (up to the gauge's scale); the blending weights are not.
+        without the option, 21.38 with ``unresolved_error`` 1 (21.37 at 0.3, 20.91 at 3). The step
+        comes after the alternation, so the lights, the materials and the history are the
+        same; the blending weights are not.
         """
         t: Transport = problem["transport"]
         s: SampleSet = problem["samples"]
@@ -451,14 +452,36 @@ class TestInvert:
         plain, weighted = fit(0.0), fit(1.0)
         score = [psnr_hdr(r.weights[:, 0], w_true[:, 0], scale=True) for r in (plain, weighted)]
         assert score[1] > score[0] + 0.5, score
-        first = [fit(alpha, iterations=1) for alpha in (0.0, 1.0)]
-        # the same lighting solves, before the gauge (set from the blending weights) scales them
-        raw = [r.light * np.asarray(r.gauge["light_scale_applied"]) for r in first]
+        # the same alternation: its lights before the final gauge, materials and history
+        raw = [r.light * np.asarray(r.gauge["light_scale_applied"]) for r in (plain, weighted)]
         np.testing.assert_allclose(raw[0], raw[1], rtol=1e-12, atol=0)
-        assert not np.allclose(first[0].beta, first[1].beta)
+        # the materials up to the final gauge's scales: their lobes over their diffuse part
+        lobes = [r.c[:, 1:] / r.c[:, :1] for r in (plain, weighted)]
+        np.testing.assert_allclose(lobes[0], lobes[1], rtol=1e-10, atol=0)
+        assert [h["objective"] for h in plain.history] == [h["objective"] for h in weighted.history]
+        assert not np.allclose(plain.beta, weighted.beta)
+        step = weighted.unresolved
+        assert step["alpha"] == 1.0 and step["lobes"] == [2]
+        assert step["objective_before"] == plain.history[-1]["objective"]
+        assert math.isfinite(step["objective_after"]) and plain.unresolved == {}
         # with no lobe listed the option changes nothing
         none = fit(1.0, iterations=2, lobes=())
         np.testing.assert_array_equal(none.weights, fit(0.0, iterations=2).weights)
+        assert none.unresolved == {}
+        # a start that the fit goes on from has no step of its own: two starts end as one
+        starts = dataclasses.replace(
+            InverseOptions(n_materials=2, max_iterations=3, unresolved_error=1.0),
+            unresolved_lobes=(2,),
+        )
+        two = invert(t, bad, dataclasses.replace(starts, specular_fraction=(0.0, 0.05)))
+        chosen = two.start["chosen"]
+        alone = invert(t, bad, dataclasses.replace(starts, specular_fraction=chosen))
+        np.testing.assert_allclose(two.weights, alone.weights, rtol=1e-3, atol=1e-9)
+        assert two.unresolved["objective_before"] == two.history[-1]["objective"]
+        # a dropped lobe takes its step with it
+        dropped = invert(t, bad, dataclasses.replace(starts, drop_lobe_share=0.9))
+        assert any(2 in d["lobes"] for d in dropped.lobes_dropped)
+        assert dropped.unresolved == {}
 
     def test_unresolved_error_options_are_checked(self, problem):
         for bad in (-0.1, float("nan"), "1", True):

@@ -232,10 +232,10 @@ properties:
         minimum: 0
         description: >
           Relative error of the radiance predicted by the basis BRDFs sharper than the map's
-          texels; in the blending step (per-vertex albedo) a sample's weight is divided by
-          1 + (this x that radiance / the residuals' robust scale)^2 at every reweighting. 0
-          leaves the weights alone.
-        default: 0.0
+          texels; after the alternation, one more blending step (per-vertex albedo, lights and
+          materials fixed) divides a sample's weight by 1 + (this x that radiance / the
+          residuals' robust scale)^2. 0 skips the step.
+        default: 0.5
       extrapolation:
         type: boolean
         description: >
