@@ -82,9 +82,10 @@ inverse:
   # Relative error of the radiance of basis BRDFs sharper than the map's texels (Phong 500
   # at n = 32): after the alternation, one more blending step (lights and materials fixed)
   # divides a sample's weight by 1 + (this x that radiance / the residuals' robust scale)^2.
-  # 0.5: +1.3 to +1.8 dB of albedo in the images of the glossy Mitsuba scenes, eval_glossy's
-  # worst held-out view 29.69 -> 31.32 dB, +2.7 dB of albedo on the 100K benchmark, in
-  # under 2 s (docs/benchmarks.md, "Fifteenth session"). 0 skips the step.
+  # 0.5: +0.2 to +2.0 dB of albedo in the images of the four glossy Mitsuba scenes,
+  # eval_glossy's worst held-out view 29.69 -> 31.32 dB, +2.7 dB of albedo on the 100K
+  # benchmark, in under 3 s; the training photos' highlights are fitted less closely
+  # (docs/benchmarks.md, "Fifteenth session"). 0 skips the step.
   unresolved_error: 0.5
   seed: 0
   # Lighting QP: Laplacian weight (relative to max diag), robust loss, solver limits.

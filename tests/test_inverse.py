@@ -419,9 +419,9 @@ class TestInvert:
         The truth's second material gets Phong 500 (lobe 2), and each sample's Phong 500
         radiance is scaled by a random factor (1 + 0.8 N(0, 1), at least 0), as a transport
         that misplaces its highlights would. Measured over 10 iterations: albedo 20.41 dB
-        without the option, 21.38 with ``unresolved_error`` 1 (21.37 at 0.3, 20.91 at 3). The step
-        comes after the alternation, so the lights, the materials and the history are the
-        same; the blending weights are not.
+        without the option, 21.38 with ``unresolved_error`` 1 (21.37 at 0.3, 20.91 at 3).
+        The step comes after the alternation, so the lights, the materials and the history
+        are the same; the blending weights are not.
         """
         t: Transport = problem["transport"]
         s: SampleSet = problem["samples"]
@@ -469,9 +469,8 @@ class TestInvert:
         np.testing.assert_array_equal(none.weights, fit(0.0, iterations=2).weights)
         assert none.unresolved == {}
         # a start that the fit goes on from has no step of its own: two starts end as one
-        starts = dataclasses.replace(
-            InverseOptions(n_materials=2, max_iterations=3, unresolved_error=1.0),
-            unresolved_lobes=(2,),
+        starts = InverseOptions(
+            n_materials=2, max_iterations=3, unresolved_error=1.0, unresolved_lobes=(2,)
         )
         two = invert(t, bad, dataclasses.replace(starts, specular_fraction=(0.0, 0.05)))
         chosen = two.start["chosen"]
