@@ -49,6 +49,7 @@ from relight.lighting import (
     robust_loss,
     solve_lighting,
 )
+from relight.mapres import unresolved_lobes
 from relight.threads import map_threads
 from relight.transport import Transport
 
@@ -985,7 +986,7 @@ def _invert(
         factor = model_error_factor(w, in_use)  # fixed for the step's IRLS rounds
         objective_before, _ = robust(w)
         for _ in range(opts.material_iterations):
-            reweight(refl.vertex_weights(beta, c))
+            reweight(w)
             beta = refl.solve_blending(
                 a,
                 y,
@@ -997,7 +998,8 @@ def _invert(
                 beta0=beta,
                 workers=workers,
             ).beta
-        objective_after, _ = robust(refl.vertex_weights(beta, c))
+            w = refl.vertex_weights(beta, c)
+        objective_after, _ = robust(w)
         elapsed = time.perf_counter() - t0
         seconds["blending"] += elapsed
         unresolved_step = {
@@ -1102,8 +1104,6 @@ def with_unresolved_lobes(options: InverseOptions, basis: BRDFBasis, n: int) -> 
     """
     if options.unresolved_error <= 0 or options.unresolved_lobes:
         return options
-    from relight.mapres import unresolved_lobes
-
     lobes = unresolved_lobes(basis, n)
     log.info(
         "inverse: unresolved_error %g applies to %s (sharper than the texels at n = %d)",
