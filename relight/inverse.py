@@ -155,19 +155,6 @@ class InverseOptions:
         Indices of the basis BRDFs that ``unresolved_error`` applies to (never 0, Lambert);
         :func:`run_relight` fills them in from the basis and the map resolution
         (:func:`relight.mapres.unresolved_lobes`) when they are not given.
-    coarse_resolution : int
-        0 (the default): the alternation runs at the transport's map side n. A power of two
-        below n: it runs first on the rows coarsened to that side
-        (:meth:`relight.transport.Transport.coarsened`), to its stopping rule or
-        ``max_iterations``, and then goes on at n for at most ``fine_iterations`` more, from
-        the coarse fit's lights (each texel's value spread over its children), reflectance,
-        lobes in use and history. A lighting solve at n = 64 costs about 8 x one at 32
-        (docs/benchmarks.md), so the coarse side does the many iterations and the fine side
-        the few that the sharp lobes need. ``unresolved_error``'s step follows the fine
-        iterations, with the fine side's unresolved lobes.
-    fine_iterations : int
-        Most iterations at the transport's side after the coarse ones (>= 1; with
-        ``coarse_resolution``).
     """
 
     n_materials: int = 3
@@ -188,8 +175,6 @@ class InverseOptions:
     extrapolation: bool = False
     unresolved_error: float = 0.0
     unresolved_lobes: tuple[int, ...] = ()
-    coarse_resolution: int = 0
-    fine_iterations: int = 5
 
     def __post_init__(self) -> None:
         if isinstance(self.lighting, dict):
@@ -202,8 +187,6 @@ class InverseOptions:
             ("material_iterations", 1),
             ("seed", 0),
             ("threads", 0),
-            ("coarse_resolution", 0),
-            ("fine_iterations", 1),
         ):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
@@ -252,9 +235,6 @@ class InverseOptions:
                 "(0 is Lambert)"
             )
         self.unresolved_lobes = tuple(sorted({int(b) for b in lobes}))
-        side = self.coarse_resolution
-        if side & (side - 1):
-            raise ValueError(f"coarse_resolution={side} but expected 0 or a power of two")
 
 
 def options_from_config(inverse: dict[str, Any], n_materials: int) -> InverseOptions:
@@ -368,10 +348,6 @@ class InverseResult:
         The final blending step of ``options.unresolved_error``: ``alpha``, ``lobes``, the
         robust objective (the samples' own weights) before and after it, and its seconds;
         empty where it did not run.
-    coarse : dict
-        With ``options.coarse_resolution``: the coarse side, its iterations (the first
-        ``iterations`` of ``history``), whether it met the stopping rule, and its seconds;
-        empty otherwise.
     """
 
     light: Float64Array
@@ -393,7 +369,6 @@ class InverseResult:
     extrapolation_step: float = 1.0
     start: dict[str, Any] = field(default_factory=dict)
     unresolved: dict[str, Any] = field(default_factory=dict)
-    coarse: dict[str, Any] = field(default_factory=dict)
 
 
 def photo_ranges(photo: np.ndarray, n_photos: int) -> list[slice]:
@@ -486,8 +461,6 @@ def invert(
         ``options.unresolved_lobes`` names a basis BRDF the transport does not have.
     """
     opts = InverseOptions() if options is None else options
-    if 0 < opts.coarse_resolution < transport.resolution:
-        return _coarse_to_fine(transport, samples, opts, progress)
     setup = _prepare(transport, samples, opts)
     starts = opts.specular_fraction
     if not isinstance(starts, tuple):
@@ -529,69 +502,6 @@ def invert(
     seconds = dict(result.seconds)
     seconds["total"] += others
     return replace(result, start=start, seconds=seconds)
-
-
-def _coarse_to_fine(
-    transport: Transport,
-    samples: SampleSet,
-    opts: InverseOptions,
-    progress: Callable[[dict[str, Any]], None] | None,
-) -> InverseResult:
-    """:func:`invert` with ``options.coarse_resolution``: coarse iterations, then fine ones."""
-    n, side = transport.resolution, opts.coarse_resolution
-    t0 = time.perf_counter()
-    rows = transport.coarsened(side)
-    coarsening = time.perf_counter() - t0
-    log.info(
-        "inverse: the alternation at n = %d first (rows coarsened in %.1f s), then at most %d "
-        "iterations at n = %d",
-        side,
-        coarsening,
-        opts.fine_iterations,
-        n,
-    )
-    coarse = invert(
-        rows,
-        samples,
-        replace(opts, coarse_resolution=0, unresolved_error=0.0, unresolved_lobes=()),
-        progress=progress,
-    )
-    f = n // side
-    light = np.repeat(np.repeat(coarse.light, f, axis=1), f, axis=2)
-    chosen = coarse.start.get("chosen", opts.specular_fraction)
-    fine = replace(
-        opts,
-        specular_fraction=float(chosen),
-        max_iterations=coarse.iterations + opts.fine_iterations,
-    )
-    setup = _prepare(transport, samples, fine)
-    log.info(
-        "inverse: %d iterations at n = %d (%s); going on at n = %d",
-        coarse.iterations,
-        side,
-        "the stopping rule met" if coarse.converged else "the cap reached",
-        n,
-    )
-    result = _invert(
-        transport,
-        samples,
-        fine,
-        setup,
-        progress=progress,
-        resume=replace(coarse, light=light),
-        condition_at=coarse.iterations + 1,
-    )
-    result = _with_setup_seconds(result, setup)
-    seconds = dict(result.seconds)
-    seconds["init"] += coarsening
-    seconds["total"] += coarsening
-    record = {
-        "resolution": side,
-        "iterations": coarse.iterations,
-        "converged": coarse.converged,
-        "seconds": round(coarse.seconds["total"] + coarsening, 3),
-    }
-    return replace(result, start=coarse.start, coarse=record, seconds=seconds)
 
 
 def _with_setup_seconds(result: InverseResult, setup: _Setup) -> InverseResult:
@@ -746,13 +656,11 @@ def _invert(
     progress: Callable[[dict[str, Any]], None] | None = None,
     resume: InverseResult | None = None,
     final_step: bool = True,
-    condition_at: int = 1,
 ) -> InverseResult:
     """:func:`invert` from one start; ``resume``: go on from that result's iterations.
 
     ``final_step``: run the blending step of ``options.unresolved_error`` after the
-    alternation (a start that another fit goes on from does not). ``condition_at``: the
-    iteration whose lighting solves estimate ``cond(H)`` (the first at a map side).
+    alternation (a start that another fit goes on from does not).
 
     Going on takes the result's lights, materials, blending weights, history, gauge, lobes in
     use and lobe-drop counts, so the iterations that follow are those of an unbroken run.
@@ -875,7 +783,7 @@ def _invert(
             task: tuple[int, int, LightingOptions],
             w_: Float64Array = w,
             light_: Float64Array = light,
-            first: bool = iteration == condition_at,
+            first: bool = iteration == 1,
             active_: np.ndarray = active,
             light_rows_: list[Transport] = light_rows,
         ) -> LightingResult:
@@ -888,8 +796,9 @@ def _invert(
             transform: str | None = "haar"
             if rows.shape[0] < n * n:
                 # Fewer rows than texels: synthesising the rows once is cheaper than carrying
-                # each pass's Gram to the pixel domain (0.8 s of 1.7 s a pass at n = 64 with
-                # 2 800 rows; docs/benchmarks.md, "Sixteenth session").
+                # each pass's Gram to the pixel domain (0.67-0.85 x a solve's time at n = 64
+                # with 2 700-2 900 rows; 1.00-1.12 x at n = 32, where there are more rows than
+                # texels; bench/lighting_rows.py, docs/benchmarks.md "Sixteenth session").
                 rows = ihaar2d(rows.reshape(-1, n, n)).reshape(-1, n * n)
                 transform = None
             return solve_lighting(
@@ -924,7 +833,7 @@ def _invert(
             diagnostics[i] = {
                 "rows": len(subsets[i]),
                 "condition": [r.condition for r in results]
-                if iteration == condition_at
+                if iteration == 1
                 else diagnostics[i].get("condition"),
                 "kkt": [r.kkt for r in results],
                 "lambda": [r.lambda_ for r in results],
@@ -1324,7 +1233,6 @@ def run_relight(
         ],
         "start": result.start,
         "unresolved_step": result.unresolved,
-        "coarse": result.coarse,
         "seconds": {k: round(v, 3) for k, v in result.seconds.items()},
         "options": _options_dict(options),
     }

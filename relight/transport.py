@@ -186,50 +186,6 @@ class Transport:
             self.resolution, self.keep, int(idx.size), sub, dict(self.seconds), self.sample_index
         )
 
-    def coarsened(self, side: int) -> Transport:
-        """The rows for the map of side ``side`` (a power of two, at most ``resolution``).
-
-        A map of side ``side`` spread over the texels of side ``n`` (each texel's value on its
-        ``f^2`` children, ``f = n / side``) has Haar coefficients only in the top-left
-        ``side x side`` block of the layout (:mod:`relight.haar`), and there ``f`` times its
-        own. So a row of the coarse map is the fine row's entries in that block, times ``f``:
-        the radiance the fine rows predict for such a map, to rounding. Rows keep at most the
-        fine rows' ``keep`` entries (fewer where some of them are finer). The sample index is
-        kept.
-
-        Raises
-        ------
-        ValueError
-            If ``side`` is not a power of two in ``[1, resolution]``.
-        """
-        n = self.resolution
-        if (
-            isinstance(side, bool)
-            or not isinstance(side, int | np.integer)
-            or side < 1
-            or side > n
-            or side & (side - 1)
-        ):
-            raise ValueError(f"side={side!r} but expected a power of two in [1, {n}]")
-        side = int(side)
-        if side == n:
-            return self
-        m = self.matrix
-        row, col = np.divmod(m.indices.astype(np.int64), n)
-        inside = (row < side) & (col < side)
-        counts = np.concatenate(([0], np.cumsum(inside, dtype=np.int64)))
-        matrix = sp.csr_matrix(
-            (
-                (m.data[inside] * np.float32(n // side)).astype(np.float32),
-                (row[inside] * side + col[inside]).astype(np.int32),
-                counts[m.indptr],
-            ),
-            shape=(m.shape[0], side * side),
-        )
-        return Transport(
-            side, self.keep, self.n_lobes, matrix, dict(self.seconds), self.sample_index
-        )
-
     def basis_radiance(self, light_hat: np.ndarray) -> np.ndarray:
         """Radiance (k, B, 3) of every basis BRDF with unit weight under Haar lighting (n, n, 3)."""
         flat = np.asarray(light_hat, dtype=np.float64).reshape(-1, 3)

@@ -161,26 +161,6 @@ class TestTransportLayout:
         with pytest.raises(ValueError, match="expected"):
             t.combined(np.ones((t.n_samples, 2)))
 
-    def test_coarsened_rows_predict_a_map_spread_over_its_children(self, problem):
-        t: Transport = problem["transport"]
-        n = t.resolution
-        rng = np.random.default_rng(4)
-        w = rng.uniform(size=(t.n_samples, t.n_lobes, 3))
-        for side in (4, 2, 1):
-            f = n // side
-            coarse_map = rng.uniform(0.1, 2.0, size=(side, side, 3))
-            fine_map = np.repeat(np.repeat(coarse_map, f, axis=0), f, axis=1)
-            rows = t.coarsened(side)
-            assert (rows.resolution, rows.n_lobes, rows.n_samples) == (side, t.n_lobes, t.n_samples)
-            assert rows.matrix.shape == (t.matrix.shape[0], side * side)
-            fine = t.radiance(haar2d(fine_map.transpose(2, 0, 1)).transpose(1, 2, 0), w)
-            got = rows.radiance(haar2d(coarse_map.transpose(2, 0, 1)).transpose(1, 2, 0), w)
-            np.testing.assert_allclose(got, fine, rtol=1e-5, atol=1e-7)
-        assert t.coarsened(n) is t
-        for bad in (0, 3, 2 * n, True, 4.0):
-            with pytest.raises(ValueError, match=rf"side={bad!r} but expected a power of two"):
-                t.coarsened(bad)
-
     def test_load_rejects_other_files(self, tmp_path):
         np.savez(tmp_path / "x.npz", a=np.zeros(3))
         with pytest.raises(ValueError, match="not a transport file"):
@@ -502,39 +482,6 @@ class TestInvert:
         assert any(2 in d["lobes"] for d in dropped.lobes_dropped)
         assert dropped.unresolved == {}
 
-    def test_coarse_to_fine_goes_on_at_the_full_side_from_the_coarse_fit(self, problem):
-        t: Transport = problem["transport"]
-        s: SampleSet = problem["samples"]
-        base = InverseOptions(n_materials=2, max_iterations=6, tol=1e-7)
-        coarse_only = invert(t.coarsened(4), s, base)
-        c2f = invert(t, s, dataclasses.replace(base, coarse_resolution=4, fine_iterations=3))
-        k = c2f.coarse["iterations"]
-        assert c2f.coarse["resolution"] == 4 and k == coarse_only.iterations
-        assert c2f.coarse["converged"] == coarse_only.converged
-        assert k < c2f.iterations <= k + 3 and len(c2f.history) == c2f.iterations
-        # the coarse iterations are those of the coarse fit; the fine ones carry on from them
-        np.testing.assert_allclose(
-            [h["objective"] for h in c2f.history[:k]],
-            [h["objective"] for h in coarse_only.history],
-            rtol=1e-9,
-        )
-        assert c2f.light.shape == (s.n_photos, t.resolution, t.resolution, 3)
-        assert c2f.history[-1]["objective"] < c2f.history[k - 1]["objective"]
-        truth = problem["w_true"][:, 0]
-        scores = [psnr_hdr(r.weights[:, 0], truth, scale=True) for r in (coarse_only, c2f)]
-        assert scores[1] > scores[0], scores
-        assert c2f.seconds["total"] >= c2f.coarse["seconds"] > 0
-        # a coarse side at or above the transport's is a plain fit
-        plain = invert(t, s, dataclasses.replace(base, max_iterations=2))
-        same = invert(t, s, dataclasses.replace(base, max_iterations=2, coarse_resolution=8))
-        np.testing.assert_array_equal(plain.weights, same.weights)
-        assert same.coarse == {} and plain.coarse == {}
-        for bad in (3, 12):
-            with pytest.raises(ValueError, match=f"coarse_resolution={bad} but expected 0"):
-                InverseOptions(coarse_resolution=bad)
-        with pytest.raises(ValueError, match="fine_iterations"):
-            InverseOptions(fine_iterations=0)
-
     def test_fewer_rows_than_texels_solve_in_the_pixel_domain(self, problem, monkeypatch):
         """A photo with fewer samples than texels: its rows are synthesised once to pixels.
 
@@ -656,8 +603,6 @@ class TestInvert:
         assert grid.lighting.holdout_fraction == 0.1
         with pytest.raises(ValueError, match="max_iterations"):
             InverseOptions(max_iterations=0)
-        c2f = options_from_config({"coarse_resolution": 16, "fine_iterations": 4}, 2)
-        assert (c2f.coarse_resolution, c2f.fine_iterations) == (16, 4)
 
 
 class TestModelFile:

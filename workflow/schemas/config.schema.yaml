@@ -236,19 +236,6 @@ properties:
           materials fixed) divides a sample's weight by 1 + (this x that radiance / the
           residuals' robust scale)^2. 0 skips the step.
         default: 0.5
-      coarse_resolution:
-        type: integer
-        enum: [0, 8, 16, 32]
-        description: >
-          0: the alternation runs at the map side n of the visibility stage. Otherwise, where
-          n is larger, it runs first on the transport coarsened to this side, and then at most
-          fine_iterations more at n, from the coarse fit.
-        default: 0
-      fine_iterations:
-        type: integer
-        minimum: 1
-        description: Most iterations at n after the coarse ones (with coarse_resolution).
-        default: 5
       extrapolation:
         type: boolean
         description: >
