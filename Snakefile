@@ -1,6 +1,10 @@
 # relight: photos of one object under unknown lighting -> relightable model.
 # Wiring only: configuration, validation, one include per stage, the targets.
+import yaml
+from snakemake.exceptions import WorkflowError
 from snakemake.utils import min_version, validate
+
+from relight.scene import SceneError, check_numbers_not_text
 
 min_version("9.20")
 
@@ -8,7 +12,14 @@ min_version("9.20")
 configfile: f"{workflow.basedir}/config/config.yaml"
 
 
-validate(config, f"{workflow.basedir}/workflow/schemas/config.schema.yaml")
+CONFIG_SCHEMA = f"{workflow.basedir}/workflow/schemas/config.schema.yaml"
+# YAML reads 1e-2 as text: say so before the schema's bare "is not of type 'number'".
+try:
+    with open(CONFIG_SCHEMA) as _fh:
+        check_numbers_not_text(config, yaml.safe_load(_fh), "the workflow's config")
+except SceneError as _err:
+    raise WorkflowError(str(_err)) from None
+validate(config, CONFIG_SCHEMA)
 
 
 include: "workflow/rules/common.smk"

@@ -97,6 +97,24 @@ def fill_defaults(instance: Any, schema: dict[str, Any]) -> Any:
     return instance
 
 
+def _number_as_text(err: jsonschema.ValidationError) -> str | None:
+    """The hint for a number that YAML read as text (``1e-2``: an exponent without a dot)."""
+    value_ = err.validator_value
+    expected = value_ if isinstance(value_, list) else [value_]
+    if err.validator != "type" or not isinstance(err.instance, str):
+        return None
+    if not {"number", "integer"} & set(expected):
+        return None
+    try:
+        value = float(err.instance)
+    except ValueError:
+        return None
+    return (
+        f"YAML reads {err.instance!r} as text (an exponent needs a dot and a signed exponent, "
+        f"as in 1.0e-2); write {value!r}"
+    )
+
+
 def _format_error(err: jsonschema.ValidationError, source: str) -> str:
     where = "/".join(str(p) for p in err.absolute_path)
     if err.validator == "additionalProperties" and isinstance(err.instance, dict):
@@ -104,7 +122,23 @@ def _format_error(err: jsonschema.ValidationError, source: str) -> str:
         unknown = sorted(str(k) for k in err.instance if k not in allowed)
         keys = ", ".join((f"{where}/{k}" if where else k) for k in unknown)
         return f"{source}: unknown key {keys} was unexpected; allowed here: {', '.join(allowed)}"
-    return f"{source}: key {where or '(top level)'}: {err.message}"
+    hint = _number_as_text(err)
+    message = f"{err.message}: {hint}" if hint else err.message
+    return f"{source}: key {where or '(top level)'}: {message}"
+
+
+def check_numbers_not_text(instance: Any, schema: dict[str, Any], source: str) -> None:
+    """Raise SceneError where the schema wants a number and YAML read one as text.
+
+    PyYAML follows YAML 1.1, which reads ``1e-2`` (no dot) as the string ``"1e-2"``; the
+    schema's own message (``'1e-2' is not of type 'number'``) does not say why. Other errors
+    are left to the full validation.
+    """
+    validator = jsonschema.Draft202012Validator(schema)
+    errors = sorted(validator.iter_errors(instance), key=lambda e: list(e.absolute_path))
+    found = [e for e in errors if _number_as_text(e)]
+    if found:
+        raise SceneError("; ".join(_format_error(e, source) for e in found[:5]))
 
 
 def validate(instance: Any, schema: dict[str, Any], source: str) -> dict[str, Any]:

@@ -5,7 +5,14 @@ from pathlib import Path
 import pytest
 import yaml
 
-from relight.scene import SceneError, fill_defaults, list_photos, load_scene, resolve_scene
+from relight.scene import (
+    SceneError,
+    check_numbers_not_text,
+    fill_defaults,
+    list_photos,
+    load_scene,
+    resolve_scene,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 SCHEMA = yaml.safe_load((ROOT / "workflow/schemas/scene.schema.yaml").read_text())
@@ -75,6 +82,34 @@ class TestLoadScene:
         p = _write(tmp_path / "s.yaml", {"synthetic": {"width": "big"}})
         with pytest.raises(SceneError, match=r"synthetic/width"):
             load_scene(p, SCHEMA)
+
+    def test_number_read_as_text_is_explained(self, tmp_path):
+        p = tmp_path / "s.yaml"
+        p.write_text("synthetic:\n  n_photos: 3\n  width: 1e2\n")
+        hint = r"synthetic/width: .*YAML reads '1e2' as text.*write 100\.0"
+        with pytest.raises(SceneError, match=hint):
+            load_scene(p, SCHEMA)
+        # text that is no number keeps the schema's message alone
+        p.write_text("synthetic:\n  width: big\n")
+        with pytest.raises(SceneError, match=r"'big' is not of type 'integer'$"):
+            load_scene(p, SCHEMA)
+
+    def test_config_numbers_read_as_text(self):
+        config_schema = yaml.safe_load((ROOT / "workflow/schemas/config.schema.yaml").read_text())
+        config = yaml.safe_load((ROOT / "config/config.yaml").read_text())
+        check_numbers_not_text(config, config_schema, "config.yaml")  # the shipped one passes
+        config["inverse"]["smoothness"] = yaml.safe_load("1e-3")
+        config["samples"]["border_px"] = yaml.safe_load("2.0e1")
+        with pytest.raises(SceneError) as err:
+            check_numbers_not_text(config, config_schema, "config.yaml")
+        message = str(err.value)
+        assert "config.yaml: key inverse/smoothness: " in message and "write 0.001" in message
+        assert "samples/border_px" in message and "write 20.0" in message
+        # a value that is text in the schema too (visibility.resolution: auto) is no error
+        config["inverse"]["smoothness"] = 1e-3
+        config["samples"]["border_px"] = 2.0
+        config["visibility"]["resolution"] = "1e2"
+        check_numbers_not_text(config, config_schema, "config.yaml")
 
     def test_relative_paths_against_scene_file(self, tmp_path):
         (tmp_path / "pics").mkdir()

@@ -211,6 +211,16 @@ class TestBadInput:
         proc = run_snakemake(tmp_path, "-n", "--config", "scene=tiny", "bogus_key=1", check=False)
         assert proc.returncode != 0 and "bogus_key" in proc.stdout + proc.stderr
 
+    def test_a_number_yaml_read_as_text_is_explained(self, tmp_path):
+        extra = tmp_path / "extra.yaml"
+        extra.write_text("inverse:\n  smoothness: 1e-2\n")
+        proc = run_snakemake(
+            tmp_path, "-n", "--configfile", str(extra), "--config", "scene=tiny", check=False
+        )
+        out = proc.stdout + proc.stderr
+        assert proc.returncode != 0
+        assert "inverse/smoothness" in out and "write 0.01" in out, out[-2000:]
+
     @pytest.mark.parametrize("name", ["../tiny", "a/../../b", ".."])
     def test_unsafe_scene_name(self, tmp_path, name):
         proc = run_snakemake(tmp_path, "-n", f"scene={name}", check=False)
