@@ -109,9 +109,10 @@ def _number_as_text(err: jsonschema.ValidationError) -> str | None:
         value = float(err.instance)
     except ValueError:
         return None
+    integer = "number" not in expected and value.is_integer()
     return (
         f"YAML reads {err.instance!r} as text (an exponent needs a dot and a signed exponent, "
-        f"as in 1.0e-2); write {value!r}"
+        f"as in 1.0e-2); write {int(value) if integer else value!r}"
     )
 
 

@@ -86,7 +86,7 @@ class TestLoadScene:
     def test_number_read_as_text_is_explained(self, tmp_path):
         p = tmp_path / "s.yaml"
         p.write_text("synthetic:\n  n_photos: 3\n  width: 1e2\n")
-        hint = r"synthetic/width: .*YAML reads '1e2' as text.*write 100\.0"
+        hint = r"synthetic/width: .*YAML reads '1e2' as text.*write 100$"
         with pytest.raises(SceneError, match=hint):
             load_scene(p, SCHEMA)
         # text that is no number keeps the schema's message alone
