@@ -9,6 +9,7 @@ so a scene file can live beside its data anywhere.
 from __future__ import annotations
 
 import copy
+import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -108,6 +109,8 @@ def _number_as_text(err: jsonschema.ValidationError) -> str | None:
     try:
         value = float(err.instance)
     except ValueError:
+        return None
+    if not math.isfinite(value):
         return None
     integer = "number" not in expected and value.is_integer()
     return (

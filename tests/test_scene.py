@@ -89,10 +89,11 @@ class TestLoadScene:
         hint = r"synthetic/width: .*YAML reads '1e2' as text.*write 100$"
         with pytest.raises(SceneError, match=hint):
             load_scene(p, SCHEMA)
-        # text that is no number keeps the schema's message alone
-        p.write_text("synthetic:\n  width: big\n")
-        with pytest.raises(SceneError, match=r"'big' is not of type 'integer'$"):
-            load_scene(p, SCHEMA)
+        # text that is no finite number keeps the schema's message alone
+        for text in ("big", "nan", "inf"):
+            p.write_text(f"synthetic:\n  width: {text}\n")
+            with pytest.raises(SceneError, match=rf"'{text}' is not of type 'integer'$"):
+                load_scene(p, SCHEMA)
 
     def test_config_numbers_read_as_text(self):
         config_schema = yaml.safe_load((ROOT / "workflow/schemas/config.schema.yaml").read_text())
