@@ -52,17 +52,22 @@ class OracleData:
     w_true: np.ndarray  # (V, B, 3): true Lambert albedo, then the true lobe weights
 
 
+def load_rows(base: Path) -> tuple[dict[str, Any], Transport, np.ndarray]:
+    """A finished scene's samples, its transport rows and which samples those rows are."""
+    data = load_samples(base / "samples" / "samples.npz")
+    rows = Transport.load(base / "transport" / "transport.npz")
+    if rows.sample_index is None:
+        raise SystemExit(f"{base}: transport has no sample_index")
+    return data, rows, rows.sample_index
+
+
 def load(base: Path) -> OracleData:
     """Read ``base`` (a scene's results folder); the true weights in the transport's basis.
 
     The transport's basis is taken to be Lambert followed by the generator's lobes in order
     (the workflow's default Phong 50 and 500 and the scenes' ``lobe_exponents``).
     """
-    data = load_samples(base / "samples" / "samples.npz")
-    rows = Transport.load(base / "transport" / "transport.npz")
-    if rows.sample_index is None:
-        raise SystemExit(f"{base}: transport has no sample_index")
-    index = rows.sample_index
+    data, rows, index = load_rows(base)
     truth = np.load(base / "synthetic" / "truth.npz")
     mesh = load_mesh(base / "geometry" / "mesh.ply")
     n_v, n_b = mesh.n_vertices, rows.n_lobes

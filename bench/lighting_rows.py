@@ -16,17 +16,20 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from albedo_oracle import load_rows
+
 from relight.haar import ihaar2d
 from relight.inverse import photo_ranges
 from relight.lighting import LightingOptions, solve_lighting
 from relight.model import RelightModel
-from relight.samples import load_samples
-from relight.transport import Transport
 
 
 def main() -> None:
@@ -35,12 +38,8 @@ def main() -> None:
     parser.add_argument("--photos", type=int, default=4)
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
-    transport = Transport.load(args.scene / "transport" / "transport.npz")
+    data, transport, index = load_rows(args.scene)
     model = RelightModel.load(args.scene / "relight" / "model.npz")
-    data = load_samples(args.scene / "samples" / "samples.npz")
-    index = transport.sample_index
-    if index is None:
-        raise SystemExit(f"{args.scene}/transport/transport.npz has no sample_index")
     n = transport.resolution
     vertex = data["vertex"][index].astype(np.int64)
     photo = data["photo"][index].astype(np.int64)

@@ -131,6 +131,12 @@ def _format_error(err: jsonschema.ValidationError, source: str) -> str:
     return f"{source}: key {where or '(top level)'}: {message}"
 
 
+def _errors(instance: Any, schema: dict[str, Any]) -> list[jsonschema.ValidationError]:
+    """Every schema error of ``instance``, in the order of their keys."""
+    validator = jsonschema.Draft202012Validator(schema)
+    return sorted(validator.iter_errors(instance), key=lambda e: list(e.absolute_path))
+
+
 def check_numbers_not_text(instance: Any, schema: dict[str, Any], source: str) -> None:
     """Raise SceneError where the schema wants a number and YAML read one as text.
 
@@ -138,17 +144,14 @@ def check_numbers_not_text(instance: Any, schema: dict[str, Any], source: str) -
     schema's own message (``'1e-2' is not of type 'number'``) does not say why. Other errors
     are left to the full validation.
     """
-    validator = jsonschema.Draft202012Validator(schema)
-    errors = sorted(validator.iter_errors(instance), key=lambda e: list(e.absolute_path))
-    found = [e for e in errors if _number_as_text(e)]
+    found = [e for e in _errors(instance, schema) if _number_as_text(e)]
     if found:
         raise SceneError("; ".join(_format_error(e, source) for e in found[:5]))
 
 
 def validate(instance: Any, schema: dict[str, Any], source: str) -> dict[str, Any]:
     """Validate against a JSON schema and fill defaults; raise SceneError naming the key."""
-    validator = jsonschema.Draft202012Validator(schema)
-    errors = sorted(validator.iter_errors(instance), key=lambda e: list(e.absolute_path))
+    errors = _errors(instance, schema)
     if errors:
         raise SceneError("; ".join(_format_error(e, source) for e in errors[:5]))
     filled = fill_defaults(instance, schema)
