@@ -3,7 +3,7 @@
 Usage: python bench/inverse.py [--materials 6] [--iterations N] [--noise 0.01] [--cache DIR]
        [--specular-fraction 0,0.05] [--irls l1] [--irls-iterations 2]
        [--reweighted-smoothness first_pass]
-       [--gram-precision float32] [--unresolved-error 0.5] [--threads N]
+       [--gram-precision float32] [--unresolved-error 0.5] [--vertex-specular R] [--threads N]
        [--oracle-lighting 1e-3,1e-4,1e-5]
        [--oracle-reflectance 14] [--no-extrapolation]
        (and the options of --help)
@@ -284,6 +284,7 @@ def main() -> None:
     )
     parser.add_argument("--gram-precision", choices=("float32", "float64"), default=None)
     parser.add_argument("--unresolved-error", type=float, default=None)
+    parser.add_argument("--vertex-specular", type=float, default=None)
     parser.add_argument("--threads", type=int, default=None, help="default: every core")
     parser.add_argument(
         "--oracle-lighting",
@@ -385,6 +386,8 @@ def main() -> None:
         opts.lighting = replace(opts.lighting, smoothness_grid=args.smoothness_grid)
     if args.unresolved_error is not None:
         opts.unresolved_error = args.unresolved_error
+    if args.vertex_specular is not None:
+        opts.vertex_specular = args.vertex_specular
     opts = with_unresolved_lobes(opts, b, n)
     if args.oracle_lighting:
         oracle_lighting(transport, samples, w_true, clean, rgb, opts, args.oracle_lighting)

@@ -87,6 +87,13 @@ inverse:
   # benchmark, in under 3 s; the training photos' highlights are fitted less closely
   # (docs/benchmarks.md, "Fifteenth session"). 0 skips the step.
   unresolved_error: 0.5
+  # 0: blend the k-means materials only (the paper's model, in which a vertex's blending
+  # weights scale its albedo and its highlights together). > 0: add one pure specular
+  # material per non-Lambert basis BRDF, blended per vertex, with this relative ridge on
+  # those weights, added after the second iteration for the lobes that carry at least
+  # vertex_specular_share of the predicted radiance.
+  vertex_specular: 0.0
+  vertex_specular_share: 0.01
   seed: 0
   # Lighting QP: Laplacian weight (relative to max diag), robust loss, solver limits.
   smoothness: 1.0e-3

@@ -155,6 +155,24 @@ class InverseOptions:
         Indices of the basis BRDFs that ``unresolved_error`` applies to (never 0, Lambert);
         :func:`run_relight` fills them in from the basis and the map resolution
         (:func:`relight.mapres.unresolved_lobes`) when they are not given.
+    vertex_specular : float
+        0 (the default) blends only the ``n_materials`` k-means materials, the paper's model,
+        in which a vertex's blending weights scale its diffuse albedo and its highlights
+        together. A positive value appends one pure specular material per non-Lambert basis
+        BRDF (:func:`relight.reflectance.lobe_materials`; grey at the start, its colour fitted
+        by B2), so that each vertex may add its own amount of each lobe; the value is the
+        relative ridge weight on those blending weights
+        (:func:`relight.reflectance.solve_blending`'s ``ridge``), which holds a vertex whose
+        samples catch no highlight of a lobe near 0 in it. They are added once, after the
+        second outer iteration (when ``drop_lobe_share`` has had its two iterations to drop
+        a lobe), for the lobes in use whose share of the predicted radiance is at least
+        ``vertex_specular_share``, and appended last in basis order, with weight 0. A
+        diffuse object thus gets none: per-vertex highlights fitted to its noise cost 3.7 dB
+        of relit PSNR-H on eval_diffuse (docs/benchmarks.md, "Seventeenth session").
+    vertex_specular_share : float
+        The share of the predicted radiance (summed over the used samples, as for
+        ``drop_lobe_share``) that a lobe needs after the second iteration to get a pure
+        specular material.
     """
 
     n_materials: int = 3
@@ -175,6 +193,8 @@ class InverseOptions:
     extrapolation: bool = False
     unresolved_error: float = 0.0
     unresolved_lobes: tuple[int, ...] = ()
+    vertex_specular: float = 0.0
+    vertex_specular_share: float = 0.01
 
     def __post_init__(self) -> None:
         if isinstance(self.lighting, dict):
@@ -200,6 +220,8 @@ class InverseOptions:
             "max_albedo_ratio",
             "drop_lobe_share",
             "unresolved_error",
+            "vertex_specular",
+            "vertex_specular_share",
         ):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float):
@@ -348,6 +370,10 @@ class InverseResult:
         The final blending step of ``options.unresolved_error``: ``alpha``, ``lobes``, the
         robust objective (the samples' own weights) before and after it, and its seconds;
         empty where it did not run.
+    vertex_specular : dict
+        The pure specular materials of ``options.vertex_specular``: the ``iteration`` after
+        which they were decided, their ``lobes`` (basis indices, in the order of the last
+        materials of ``c``) and those lobes' ``shares``; empty where not decided.
     """
 
     light: Float64Array
@@ -369,6 +395,7 @@ class InverseResult:
     extrapolation_step: float = 1.0
     start: dict[str, Any] = field(default_factory=dict)
     unresolved: dict[str, Any] = field(default_factory=dict)
+    vertex_specular: dict[str, Any] = field(default_factory=dict)
 
 
 def photo_ranges(photo: np.ndarray, n_photos: int) -> list[slice]:
@@ -715,6 +742,26 @@ def _invert(
             light_rows = [t.lobes(active) for t in light_rows_all]
         if resume.lobes_below.shape == (n_b,):
             below = resume.lobes_below.copy()
+    # The pure specular materials of options.vertex_specular, last, one per lobe in
+    # ``specular["lobes"]``; decided once, after the second iteration.
+    specular: dict[str, Any] = dict(resume.vertex_specular) if resume is not None else {}
+    ridge: Float64Array | None = None
+    free: np.ndarray | None = None
+
+    def specular_structure() -> tuple[Float64Array | None, np.ndarray | None]:
+        """B1's ridge and B2's free coefficients for the pure specular materials."""
+        lobes_ = specular.get("lobes", [])
+        if not lobes_:
+            return None, None
+        m0 = c.shape[0] - len(lobes_)
+        ridge_ = np.zeros(c.shape[0])
+        ridge_[m0:] = opts.vertex_specular
+        free_ = np.ones((c.shape[0], n_b), dtype=bool)
+        free_[m0:] = False
+        free_[m0 + np.arange(len(lobes_)), lobes_] = True
+        return ridge_, free_
+
+    ridge, free = specular_structure()
     seconds["init"] = time.perf_counter() - t0
 
     history: list[dict[str, Any]] = []
@@ -755,6 +802,21 @@ def _invert(
         floor = opts.lighting.l1_epsilon * np.median(np.abs(y[used]), axis=0)
         tau = np.maximum(1.4826 * np.median(r_[used], axis=0), floor)
         return np.asarray(1.0 / (1.0 + (opts.unresolved_error * s_ / tau) ** 2), np.float32)
+
+    def blending_step(weights_: np.ndarray) -> refl.BlendResult:
+        """B1 for the current materials, warm-started from the current blending weights."""
+        return refl.solve_blending(
+            a,
+            y,
+            weights_,
+            vertex,
+            c,
+            n_v,
+            l1=opts.blend_l1,
+            beta0=beta,
+            workers=workers,
+            ridge=ridge,
+        )
 
     def reweight(w_: Float64Array) -> None:
         """Every sample's confidence times the IRLS weight of its current residual."""
@@ -875,14 +937,12 @@ def _invert(
                 step_seconds["basis"] += time.perf_counter() - t0
             t0 = time.perf_counter()
             c_start, beta_start = c, beta
-            blend = refl.solve_blending(
-                a, y, weights_pc, vertex, c, n_v, l1=opts.blend_l1, beta0=beta, workers=workers
-            )
+            blend = blending_step(weights_pc)
             beta = blend.beta
             step_seconds["blending"] += time.perf_counter() - t0
             t0 = time.perf_counter()
             c, _ = refl.solve_materials(
-                a, y, weights_pc, vertex, beta, n_materials=c.shape[0], workers=workers
+                a, y, weights_pc, vertex, beta, n_materials=c.shape[0], workers=workers, free=free
             )
             if len(active) < n_b:  # dropped lobes have zero columns: keep them at 0
                 c[:, np.setdiff1d(np.arange(n_b), active)] = 0.0
@@ -918,18 +978,25 @@ def _invert(
 
         # ---- drop basis BRDFs that predict (almost) nothing ------------------------------
         w = refl.vertex_weights(beta, c)
-        if opts.drop_lobe_share > 0 and len(active) > 1:
+        deciding = opts.vertex_specular > 0 and not specular and iteration >= 2
+        share = np.zeros(n_b)
+        if (opts.drop_lobe_share > 0 or deciding) and len(active) > 1:
             contribution = np.zeros(n_b)
             for sl in ranges:
                 part = np.abs(a[sl] * w[vertex[sl]]) * used[sl, None, None]
                 contribution += part.sum(axis=(0, 2))
             share = contribution / max(float(contribution.sum()), np.finfo(float).tiny)
+        if opts.drop_lobe_share > 0 and len(active) > 1:
             for b in active[1:]:
                 below[b] = below[b] + 1 if share[b] < opts.drop_lobe_share else 0
             drop = [int(b) for b in active[1:] if below[b] >= 2]
             if drop:
                 active = np.array([b for b in active if b not in drop])
                 c[:, drop] = 0.0
+                lobes_now = specular.get("lobes", [])
+                m0 = c.shape[0] - len(lobes_now)
+                # their pure specular materials are all 0 now: so are those weights
+                beta[:, [m0 + j for j, b in enumerate(lobes_now) if b in drop]] = 0.0
                 a[:, drop] = 0.0
                 w = refl.vertex_weights(beta, c)
                 per_photo = [t.lobes(active) for t in per_photo_all]
@@ -947,6 +1014,26 @@ def _invert(
                     n_b,
                 )
 
+        # ---- pure specular materials (options.vertex_specular), decided once --------------
+        if deciding:
+            chosen = [int(b) for b in active[1:] if share[b] >= opts.vertex_specular_share]
+            specular = {
+                "iteration": iteration,
+                "lobes": chosen,
+                "shares": [float(share[b]) for b in chosen],
+            }
+            if chosen:  # appended with weight 0: the prediction is unchanged
+                c = np.concatenate([c, refl.lobe_materials(n_b)[0][[b - 1 for b in chosen]]])
+                beta = np.concatenate([beta, np.zeros((n_v, len(chosen)))], axis=1)
+                ridge, free = specular_structure()
+            log.info(
+                "iteration %d: pure specular materials for basis BRDFs %s (share of the "
+                "radiance at least %g)",
+                iteration,
+                chosen or "none",
+                opts.vertex_specular_share,
+            )
+
         # ---- objective ------------------------------------------------------------------
         objective, sq = robust(w)
 
@@ -958,6 +1045,7 @@ def _invert(
             "objective": objective,
             "rmse": rmse,
             "extrapolated": taken,
+            "lobe_share": share.tolist(),
             "seconds": {k: round(v, 3) for k, v in step_seconds.items()},
             "total_seconds": round(time.perf_counter() - t_it, 3),
         }
@@ -995,17 +1083,7 @@ def _invert(
         objective_before, _ = robust(w)
         for _ in range(opts.material_iterations):
             reweight(w)
-            beta = refl.solve_blending(
-                a,
-                y,
-                weights_pc * factor,
-                vertex,
-                c,
-                n_v,
-                l1=opts.blend_l1,
-                beta0=beta,
-                workers=workers,
-            ).beta
+            beta = blending_step(weights_pc * factor).beta
             w = refl.vertex_weights(beta, c)
         objective_after, _ = robust(w)
         elapsed = time.perf_counter() - t0
@@ -1100,6 +1178,7 @@ def _invert(
         lobes_below=below,
         extrapolation_step=step,
         unresolved=unresolved_step,
+        vertex_specular=specular,
     )
 
 
@@ -1233,6 +1312,7 @@ def run_relight(
         ],
         "start": result.start,
         "unresolved_step": result.unresolved,
+        "vertex_specular": result.vertex_specular,
         "seconds": {k: round(v, 3) for k, v in result.seconds.items()},
         "options": _options_dict(options),
     }

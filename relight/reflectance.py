@@ -54,6 +54,7 @@ __all__ = [
     "fix_gauge",
     "hsv_kmeans_init",
     "initial_materials",
+    "lobe_materials",
     "nnls_gram",
     "predict",
     "renormalise",
@@ -616,6 +617,35 @@ def initial_materials(
     return c, beta
 
 
+def lobe_materials(basis_size: int) -> tuple[Float64Array, BoolArray]:
+    """One pure specular material per non-Lambert basis BRDF, to be blended per vertex.
+
+    The paper's materials tie a vertex's specular weights to its diffuse albedo: blending
+    weights scale a material's whole BRDF, so a texture in the albedo alone (paint on a glossy
+    surface) cannot be fitted without dimming the highlights with it. Appended to the
+    k-means materials, these let each vertex add its own amount of each lobe.
+
+    Parameters
+    ----------
+    basis_size : int
+        ``B`` (>= 1); basis 0 is the Lambert BRDF.
+
+    Returns
+    -------
+    c : ndarray of shape (B - 1, B, 3), float64
+        ``c[j, j + 1, :] = 1`` (grey, the light's colour), every other coefficient 0.
+    free : ndarray of shape (B - 1, B), bool
+        The one coefficient of each that :func:`solve_materials` may change (its colour).
+    """
+    n_b = _check_int(basis_size, "basis_size", low=1)
+    c = np.zeros((n_b - 1, n_b, 3))
+    free = np.zeros((n_b - 1, n_b), dtype=bool)
+    for j in range(n_b - 1):
+        c[j, j + 1, :] = 1.0
+        free[j, j + 1] = True
+    return c, free
+
+
 # --------------------------------------------------------------------------------------------
 # Batched non-negative least squares in Gram form
 # --------------------------------------------------------------------------------------------
@@ -1024,6 +1054,7 @@ def solve_blending(
     sweeps: int | None = None,
     tol: float = 1e-12,
     workers: int = 1,
+    ridge: npt.ArrayLike | None = None,
 ) -> BlendResult:
     """Step B1: per-vertex blending weights for fixed materials, all vertices at once.
 
@@ -1055,6 +1086,12 @@ def solve_blending(
         Threads for the Grams' per-row products and for the solves (the valid vertices in
         ``workers`` parts of at least 4096). The per-vertex problems are independent, so the
         result does not depend on ``workers``.
+    ridge : array_like of shape (M,), optional
+        Relative ridge weight of each material's blending weight (>= 0; default none):
+        ``rho_m = ridge[m] * median of G_x[m, m]`` over the valid vertices where it is
+        positive, added to every ``G_x[m, m]``. It bounds a weight that a vertex's samples
+        barely constrain (a pure specular material whose highlight none of the vertex's
+        samples catches) by pulling it towards 0.
 
     Returns
     -------
@@ -1073,7 +1110,7 @@ def solve_blending(
     For vertex ``x`` with samples ``p`` the problem is
 
         min_{beta_x >= 0}  1/2 sum_{p,c} weights[p, c] (y[p, c] - (M_x beta_x)[p, c])^2
-                           + lambda sum_m beta_{x,m},
+                           + lambda sum_m beta_{x,m} + 1/2 sum_m rho_m beta_{x,m}^2,
         M_x[(p, c), m] = sum_b c[m, b, c] a[p, b, c],
 
     i.e. ``min 1/2 beta^T G_x beta - (h_x - lambda 1)^T beta`` with ``G_x = M_x^T W M_x`` and
@@ -1097,6 +1134,13 @@ def solve_blending(
     n_m = c_.shape[0]
     lam_rel = _check_real(l1, "l1", low=0.0)
     meth = _enum_value(BlendMethod, method, "method")
+    rho_rel = None
+    if ridge is not None:
+        rho_rel = _as_float(ridge, "ridge").astype(np.float64, copy=False)
+        if rho_rel.shape != (n_m,):
+            raise ValueError(f"ridge.shape={rho_rel.shape} but expected ({n_m},), one per material")
+        if rho_rel.size and rho_rel.min() < 0:
+            raise ValueError("ridge holds negative values but expected weights >= 0")
     x0 = None
     if beta0 is not None:
         x0 = _check_beta(beta0, n_v)
@@ -1113,6 +1157,11 @@ def solve_blending(
     lam = 0.0
     iterations = 0
     idx = np.flatnonzero(valid)
+    if rho_rel is not None and idx.size:
+        for m in np.flatnonzero(rho_rel > 0):
+            diag = g[idx, m, m]
+            if (diag > 0).any():
+                g[:, m, m] += rho_rel[m] * float(np.median(diag[diag > 0]))
     if idx.size and n_m:
         lam = lam_rel * float(np.median(trace[idx] / n_m))
 
@@ -1158,6 +1207,7 @@ def solve_materials(
     n_materials: int | None = None,
     tol: float = 1e-12,
     workers: int = 1,
+    free: npt.ArrayLike | None = None,
 ) -> tuple[Float64Array, Float64Array]:
     """Step B2: the material coefficients for fixed blending weights, one NNLS per channel.
 
@@ -1180,6 +1230,9 @@ def solve_materials(
     workers : int, default 1
         Threads for the chunks' Grams; they are summed in chunk order, so the result does not
         depend on ``workers``.
+    free : array_like of shape (M, B), bool, optional
+        Which coefficients are solved for (every channel); the others are held at 0 (a pure
+        specular material, :func:`lobe_materials`, has one free lobe). Default all.
 
     Returns
     -------
@@ -1217,6 +1270,15 @@ def solve_materials(
     a_, y_, w_, v_ = _check_rows(a_, y, weights, vertex, n_v)
     n_rows, n_b = a_.shape[0], a_.shape[1]
     n_u = n_m * n_b
+    if free is None:
+        held = np.zeros(n_u, dtype=bool)
+    else:
+        free_ = np.asarray(free)
+        if free_.shape != (n_m, n_b) or free_.dtype != np.bool_:
+            raise ValueError(
+                f"free.shape={free_.shape}, dtype={free_.dtype} but expected ({n_m}, {n_b}) bool"
+            )
+        held = ~free_.reshape(-1)
 
     def chunk_gram(s0: int) -> tuple[Float64Array, Float64Array]:
         s1 = min(n_rows, s0 + _CHUNK_ROWS)
@@ -1241,6 +1303,11 @@ def solve_materials(
         for h_k, g_k in map_threads(chunk_gram, starts[b0 : b0 + step], workers):
             hess += h_k
             grad += g_k
+    if held.any():  # decoupled unknowns with a zero gradient: the solution holds them at 0
+        hess[:, held, :] = 0.0
+        hess[:, :, held] = 0.0
+        hess[:, held, held] = 1.0
+        grad[:, held] = 0.0
     coef, kkt, _ = nnls_gram(hess, grad, tol=tol)
     return np.ascontiguousarray(coef.reshape(3, n_m, n_b).transpose(1, 2, 0)), kkt
 

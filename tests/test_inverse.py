@@ -482,6 +482,91 @@ class TestInvert:
         assert any(2 in d["lobes"] for d in dropped.lobes_dropped)
         assert dropped.unresolved == {}
 
+    def test_vertex_specular_frees_the_highlights_from_the_albedo(self, problem):
+        """A textured albedo under a constant highlight, which the paper's model cannot fit.
+
+        The truth's blue material gets a brightness texture of 0.4-1.6 in its albedo and a
+        constant Phong 50 weight of 0.3. Blending weights scale a material's whole BRDF, so
+        without the option the fitted highlights follow the albedo (correlation 0.995 over
+        the blue vertices); with one pure material per lobe, added after the second
+        iteration and blended per vertex, less so (0.73), and the fit is better after 10
+        iterations: RMSE 0.0068 against 0.0124, albedo 28.42 against 27.19 dB.
+        """
+        t: Transport = problem["transport"]
+        s: SampleSet = problem["samples"]
+        rng = np.random.default_rng(3)
+        w_true = problem["w_true"].copy()
+        shiny = w_true[:, 0, 2] > w_true[:, 0, 0]
+        shade = rng.uniform(0.4, 1.6, size=len(w_true))
+        w_true[:, 0] *= (shade / problem["w_true"][:, 0].mean(1) * w_true[:, 0].mean())[:, None]
+        w_true[shiny, 1] = 0.3
+        rgb = np.zeros_like(s.rgb)
+        for i, sl in enumerate(photo_ranges(s.photo, s.n_photos)):
+            hat = haar2d(problem["lights"][i].transpose(2, 0, 1)).transpose(1, 2, 0)
+            rgb[sl] = t.subset(sl).radiance(hat, w_true[s.vertex[sl]])
+        textured = dataclasses.replace(s, rgb=rgb)
+        fits = [
+            invert(t, textured, InverseOptions(n_materials=2, vertex_specular=r)) for r in (0, 0.01)
+        ]
+        corr = []
+        for res in fits:
+            x = shiny & res.observed
+            corr.append(np.corrcoef(res.weights[x, 1].mean(1), res.weights[x, 0].mean(1))[0, 1])
+        assert corr[0] > 0.95 and corr[1] < 0.85, corr
+        rmse = [res.history[-1]["rmse"] for res in fits]
+        assert rmse[1] < 0.7 * rmse[0], rmse
+        albedo = [psnr_hdr(res.weights[:, 0], w_true[:, 0], scale=True) for res in fits]
+        assert albedo[1] > albedo[0] + 0.5, albedo
+        plain, free = fits
+        # both lobes carry over 1 % of the radiance after iteration 2 (8.6 % and 1.1 %)
+        assert free.vertex_specular["iteration"] == 2 and free.vertex_specular["lobes"] == [1, 2]
+        assert plain.vertex_specular == {}
+        assert plain.c.shape == (2, 3, 3) and free.c.shape == (4, 3, 3)
+        # the pure materials keep their one lobe (its colour fitted), nothing else
+        assert np.all(free.c[2, [0, 2]] == 0) and np.all(free.c[3, :2] == 0)
+        assert np.all(free.c[2, 1] > 0)
+        # a lobe under vertex_specular_share gets none (Phong 500: 1.1 % of the radiance)
+        one = invert(
+            t,
+            textured,
+            InverseOptions(
+                n_materials=2, max_iterations=3, vertex_specular=0.01, vertex_specular_share=0.05
+            ),
+        )
+        assert one.vertex_specular["lobes"] == [1] and one.c.shape == (3, 3, 3)
+        # a lobe dropped after its material was added (Phong 500 at iteration 3, its share
+        # 1.9 % < 2 %): that material is all 0, and so are its blending weights
+        late = invert(
+            t,
+            textured,
+            InverseOptions(
+                n_materials=2,
+                max_iterations=5,
+                vertex_specular=0.01,
+                vertex_specular_share=0.005,
+                drop_lobe_share=0.02,
+            ),
+        )
+        assert late.vertex_specular["lobes"] == [1, 2]
+        assert [(d["iteration"], d["lobes"]) for d in late.lobes_dropped] == [(3, [2])]
+        np.testing.assert_array_equal(late.c[3], 0.0)
+        np.testing.assert_array_equal(late.beta[:, 3], 0.0)
+        assert np.all(late.beta[:, 2] >= 0) and late.beta[:, 2].max() > 0
+        assert np.all(np.isfinite(late.weights))
+        # a diffuse truth whose lobes are dropped at iteration 2 gets none
+        diffuse = invert(
+            t,
+            _diffuse_truth(problem),
+            InverseOptions(
+                n_materials=2, max_iterations=4, vertex_specular=0.01, drop_lobe_share=0.5
+            ),
+        )
+        assert diffuse.vertex_specular == {"iteration": 2, "lobes": [], "shares": []}
+        assert diffuse.c.shape == (2, 3, 3)
+        for bad in (-0.01, math.nan, True):
+            with pytest.raises(ValueError, match="vertex_specular"):
+                InverseOptions(vertex_specular=bad)
+
     def test_fewer_rows_than_texels_solve_in_the_pixel_domain(self, problem, monkeypatch):
         """A photo with fewer samples than texels: its rows are synthesised once to pixels.
 

@@ -280,6 +280,22 @@ class TestInitialMaterials:
 METHODS = [rf.BlendMethod.ACTIVE_SET, rf.BlendMethod.ENUMERATE, rf.BlendMethod.COORDINATE]
 
 
+class TestLobeMaterials:
+    def test_one_grey_material_per_specular_lobe(self):
+        c, free = rf.lobe_materials(3)
+        assert c.shape == (2, 3, 3) and free.shape == (2, 3)
+        np.testing.assert_array_equal(c[0, 1], 1.0)
+        np.testing.assert_array_equal(c[1, 2], 1.0)
+        assert c.sum() == 6.0
+        np.testing.assert_array_equal(free, [[False, True, False], [False, False, True]])
+        c1, free1 = rf.lobe_materials(1)  # Lambert alone: none
+        assert c1.shape == (0, 1, 3) and free1.shape == (0, 1)
+
+    def test_error(self):
+        with pytest.raises(ValueError, match="basis_size=0"):
+            rf.lobe_materials(0)
+
+
 class TestNnlsGram:
     @pytest.mark.parametrize("method", METHODS)
     def test_hand_computed(self, method):
@@ -488,9 +504,49 @@ class TestSolveBlending:
         )
         np.testing.assert_allclose(cd.beta, ref.beta, atol=1e-6)
 
+    def test_ridge_equals_augmented_nnls_and_bounds_an_unseen_weight(self, blend_problem):
+        p = blend_problem
+        rng = np.random.default_rng(14)
+        noisy = p["y"] + 0.05 * rng.standard_normal(p["y"].shape)
+        ridge = np.array([0.0, 0.0, 0.1, 0.3])
+        res = rf.solve_blending(
+            p["a"], noisy, p["weights"], p["vertex"], p["c"], 2000, l1=0.0, ridge=ridge
+        )
+        gram, _, _ = rf.blending_gram(p["a"], noisy, p["weights"], p["vertex"], p["c"], 2000)
+        rho = ridge * np.median(gram[:, np.arange(4), np.arange(4)], axis=0)
+        for x in rng.choice(2000, 20, replace=False):
+            mat, rhs = explicit_rows(p["a"], noisy, p["weights"], p["vertex"], p["c"], x)
+            # + 1/2 rho_m beta_m^2 is the row sqrt(rho_m) e_m with right-hand side 0.
+            aug = np.vstack([mat, np.diag(np.sqrt(rho))])
+            ref = nnls(aug, np.concatenate([rhs, np.zeros(4)]))[0]
+            np.testing.assert_allclose(res.beta[x], ref, atol=1e-8)
+        assert res.kkt.max() < 1e-8
+        # A pure material that one vertex's samples barely see (a highlight that none of them
+        # catches): without the ridge its weight is the noise over ~0, with it about 0.
+        c = np.concatenate([p["c"], np.zeros((1, 3, 3))])
+        c[4, 2, :] = 1.0
+        a = p["a"].copy()
+        a[p["vertex"] == 5, 2, :] = 1e-9
+        y = noisy.copy()
+        loose = rf.solve_blending(a, y, p["weights"], p["vertex"], c, 2000, l1=0.0)
+        bound = rf.solve_blending(
+            a, y, p["weights"], p["vertex"], c, 2000, l1=0.0, ridge=[0, 0, 0, 0, 0.01]
+        )
+        assert loose.beta[5, 4] > 1e3 and bound.beta[5, 4] < 1e-3
+        np.testing.assert_allclose(
+            rf.solve_blending(p["a"], noisy, p["weights"], p["vertex"], p["c"], 2000).beta,
+            rf.solve_blending(
+                p["a"], noisy, p["weights"], p["vertex"], p["c"], 2000, ridge=np.zeros(4)
+            ).beta,
+        )
+
     def test_errors(self, blend_problem):
         p = blend_problem
         args = (p["a"], p["y"], p["weights"], p["vertex"])
+        with pytest.raises(ValueError, match=r"ridge.shape=\(3,\) but expected \(4,\)"):
+            rf.solve_blending(*args, p["c"], 2000, ridge=[0.0, 0.0, 0.0])
+        with pytest.raises(ValueError, match="ridge holds negative values"):
+            rf.solve_blending(*args, p["c"], 2000, ridge=[0.0, 0.0, 0.0, -1.0])
         with pytest.raises(ValueError, match=r"c.shape=\(4, 2, 3\) but expected \(M, 3, 3\)"):
             rf.solve_blending(*args, p["c"][:, :2], 2000)
         with pytest.raises(ValueError, match=r"y.shape=\(10, 3\) but expected \(60000, 3\)"):
@@ -545,9 +601,35 @@ class TestSolveMaterials:
         np.testing.assert_allclose(c[:4, :2], p["c"][:, :2], atol=1e-10)
         assert kkt.max() < 1e-8
 
+    def test_held_coefficients_stay_zero_and_the_rest_are_optimal(self, blend_problem):
+        p = blend_problem
+        rng = np.random.default_rng(15)
+        noisy = p["y"] + 0.05 * rng.standard_normal(p["y"].shape)
+        free = np.ones((4, 3), dtype=bool)
+        free[3] = [False, False, True]  # a pure specular material: only lobe 2
+        free[1, 0] = False
+        c, kkt = rf.solve_materials(p["a"], noisy, p["weights"], p["vertex"], p["beta"], free=free)
+        np.testing.assert_array_equal(c[~free], 0.0)
+        assert kkt.max() < 1e-8
+        cols = np.flatnonzero(free.reshape(-1))
+        for ch in range(3):
+            x = (p["beta"][p["vertex"]][:, :, None] * p["a"][:, None, :, ch]).reshape(-1, 12)
+            s = np.sqrt(p["weights"][:, ch])
+            ref = nnls(x[:, cols] * s[:, None], noisy[:, ch] * s)[0]
+            np.testing.assert_allclose(c[:, :, ch].reshape(-1)[cols], ref, atol=1e-9)
+        everything = rf.solve_materials(p["a"], noisy, p["weights"], p["vertex"], p["beta"])[0]
+        all_free = rf.solve_materials(
+            p["a"], noisy, p["weights"], p["vertex"], p["beta"], free=np.ones((4, 3), bool)
+        )[0]
+        np.testing.assert_array_equal(all_free, everything)
+
     def test_errors(self, blend_problem):
         p = blend_problem
         args = (p["a"], p["y"], p["weights"], p["vertex"])
+        with pytest.raises(ValueError, match=r"free.shape=\(4, 2\), dtype=bool but expected"):
+            rf.solve_materials(*args, p["beta"], free=np.ones((4, 2), bool))
+        with pytest.raises(ValueError, match=r"free.shape=\(4, 3\), dtype=int64 but expected"):
+            rf.solve_materials(*args, p["beta"], free=np.ones((4, 3), int))
         with pytest.raises(ValueError, match=r"n_materials=3 but beta.shape=\(2000, 4\)"):
             rf.solve_materials(*args, p["beta"], n_materials=3)
         with pytest.raises(ValueError, match=r"but expected \[0, 10\)"):

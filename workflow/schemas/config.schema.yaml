@@ -236,6 +236,23 @@ properties:
           materials fixed) divides a sample's weight by 1 + (this x that radiance / the
           residuals' robust scale)^2. 0 skips the step.
         default: 0.5
+      vertex_specular:
+        type: number
+        minimum: 0
+        description: >
+          0 blends the k-means materials only (the paper's model: a vertex's blending weights
+          scale its albedo and its highlights together). A positive value adds one pure
+          specular material per non-Lambert basis BRDF, blended per vertex, and is the
+          relative ridge weight on those blending weights. They are added after the second
+          iteration, for the lobes with at least vertex_specular_share of the radiance.
+        default: 0.0
+      vertex_specular_share:
+        type: number
+        minimum: 0
+        description: >
+          The share of the predicted radiance a lobe needs after the second iteration to get
+          a pure specular material (vertex_specular).
+        default: 0.01
       extrapolation:
         type: boolean
         description: >
