@@ -91,8 +91,12 @@ inverse:
   # weights scale its albedo and its highlights together). > 0: add one pure specular
   # material per non-Lambert basis BRDF, blended per vertex, with this relative ridge on
   # those weights, added after the second iteration for the lobes that carry at least
-  # vertex_specular_share of the predicted radiance.
-  vertex_specular: 0.0
+  # vertex_specular_share of the predicted radiance (so a diffuse object gets none).
+  # 0.01: +2.2 to +3.0 dB of albedo in the images of three glossy Mitsuba scenes and
+  # +0.4 to +1.6 dB relit; the diffuse scenes and the demo unchanged; the 100K benchmark
+  # 154.5 s against 229.6 s, albedo 26.08 against 25.00 dB (docs/benchmarks.md,
+  # "Seventeenth session").
+  vertex_specular: 0.01
   vertex_specular_share: 0.01
   seed: 0
   # Lighting QP: Laplacian weight (relative to max diag), robust loss, solver limits.

@@ -156,7 +156,8 @@ class InverseOptions:
         :func:`run_relight` fills them in from the basis and the map resolution
         (:func:`relight.mapres.unresolved_lobes`) when they are not given.
     vertex_specular : float
-        0 (the default) blends only the ``n_materials`` k-means materials, the paper's model,
+        0 (the default here; 0.01 in the workflow's ``config/config.yaml``) blends only the
+        ``n_materials`` k-means materials, the paper's model,
         in which a vertex's blending weights scale its diffuse albedo and its highlights
         together. A positive value appends one pure specular material per non-Lambert basis
         BRDF (:func:`relight.reflectance.lobe_materials`; grey at the start, its colour fitted

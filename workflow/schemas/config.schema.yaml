@@ -245,7 +245,7 @@ properties:
           specular material per non-Lambert basis BRDF, blended per vertex, and is the
           relative ridge weight on those blending weights. They are added after the second
           iteration, for the lobes with at least vertex_specular_share of the radiance.
-        default: 0.0
+        default: 0.01
       vertex_specular_share:
         type: number
         minimum: 0
