@@ -349,7 +349,9 @@ class InverseResult:
     converged : bool
         The relative decrease fell below ``tol`` (else ``max_iterations`` was reached).
     history : list of dict
-        Per outer iteration: ``objective`` (robust), ``rmse``, ``seconds`` per step.
+        Per outer iteration: ``objective`` (robust), ``rmse``, ``seconds`` per step, and
+        ``lobe_share`` (each basis BRDF's share of the predicted radiance) where it was
+        computed (``drop_lobe_share`` or ``vertex_specular`` on, two or more lobes in use).
     lighting : list of dict
         Per photo the last lighting solves' diagnostics (condition, KKT, lambda, rows, RMS).
     gauge : dict
@@ -981,7 +983,8 @@ def _invert(
         w = refl.vertex_weights(beta, c)
         deciding = opts.vertex_specular > 0 and not specular and iteration >= 2
         share = np.zeros(n_b)
-        if (opts.drop_lobe_share > 0 or deciding) and len(active) > 1:
+        shared = (opts.drop_lobe_share > 0 or deciding) and len(active) > 1
+        if shared:
             contribution = np.zeros(n_b)
             for sl in ranges:
                 part = np.abs(a[sl] * w[vertex[sl]]) * used[sl, None, None]
@@ -1046,10 +1049,11 @@ def _invert(
             "objective": objective,
             "rmse": rmse,
             "extrapolated": taken,
-            "lobe_share": share.tolist(),
             "seconds": {k: round(v, 3) for k, v in step_seconds.items()},
             "total_seconds": round(time.perf_counter() - t_it, 3),
         }
+        if shared:  # each basis BRDF's share of the predicted radiance (0 for dropped ones)
+            entry["lobe_share"] = share.tolist()
         history.append(entry)
         log.info(
             "iteration %d: robust objective %.6g, RMSE %.4g, %.1f s (%s)",
