@@ -54,6 +54,7 @@ __all__ = [
     "encode_srgb",
     "html_table",
     "inputs_from_results",
+    "materials_fact",
     "pick_views",
     "point_light_position",
     "registration_summary",
@@ -629,6 +630,17 @@ def _figure(uri: str, caption: str, width: int | None = None, alt: str = "") -> 
     )
 
 
+def materials_fact(metrics: dict[str, Any]) -> Any:
+    """The number of materials, and how many of them are pure specular ones (vertex_specular)."""
+    n = metrics.get("n_materials")
+    lobes = (metrics.get("vertex_specular") or {}).get("lobes") or []
+    if n is None or not lobes:
+        return n
+    names = metrics.get("basis") or []
+    which = ", ".join(str(names[b]) if b < len(names) else str(b) for b in lobes)
+    return f"{n} ({len(lobes)} of them pure specular: {which})"
+
+
 def _facts(items: Sequence[tuple[str, Any]]) -> str:
     rows = "".join(f"<dt>{html.escape(k)}</dt><dd>{html.escape(_fmt(v))}</dd>" for k, v in items)
     return f'<dl class="facts">{rows}</dl>'
@@ -895,7 +907,7 @@ def _errors_section(metrics: dict[str, Any], rerender: dict[str, Any] | None) ->
         ("converged", metrics.get("converged")),
         ("samples", metrics.get("n_samples")),
         ("vertices observed", metrics.get("n_observed_vertices")),
-        ("materials", metrics.get("n_materials")),
+        ("materials", materials_fact(metrics)),
         ("basis", ", ".join(metrics.get("basis", []))),
         ("light map", f"{metrics.get('resolution')} x {metrics.get('resolution')} octahedral"),
     ]

@@ -24,6 +24,7 @@ from relight.report import (
     encode_srgb,
     html_table,
     inputs_from_results,
+    materials_fact,
     pick_views,
     point_light_position,
     registration_summary,
@@ -336,6 +337,15 @@ class TestRegistrationSummary:
         assert "sfm/report.json) is missing" in lead and facts == []
         with pytest.raises(ValueError, match="geometry='colmap' but expected one of"):
             registration_summary("colmap")
+
+
+class TestMaterialsFact:
+    def test_pure_specular_materials_named(self):
+        basis = ["lambert", "phong_n50", "phong_n500"]
+        metrics = {"n_materials": 5, "basis": basis, "vertex_specular": {"lobes": [1, 2]}}
+        assert materials_fact(metrics) == "5 (2 of them pure specular: phong_n50, phong_n500)"
+        assert materials_fact({"n_materials": 3, "vertex_specular": {"lobes": []}}) == 3
+        assert materials_fact({"n_materials": 3}) == 3 and materials_fact({}) is None
 
 
 class TestOptionsAndInputs:
