@@ -760,8 +760,7 @@ def _invert(
         ridge_ = np.zeros(c.shape[0])
         ridge_[m0:] = opts.vertex_specular
         free_ = np.ones((c.shape[0], n_b), dtype=bool)
-        free_[m0:] = False
-        free_[m0 + np.arange(len(lobes_)), lobes_] = True
+        free_[m0:] = refl.lobe_materials(n_b)[1][[b - 1 for b in lobes_]]
         return ridge_, free_
 
     ridge, free = specular_structure()
