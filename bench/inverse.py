@@ -4,6 +4,7 @@ Usage: python bench/inverse.py [--materials 6] [--iterations N] [--noise 0.01] [
        [--specular-fraction 0,0.05] [--irls l1] [--irls-iterations 2]
        [--reweighted-smoothness first_pass]
        [--gram-precision float32] [--unresolved-error 0.5] [--vertex-specular R] [--threads N]
+       [--smoothness-huber C]
        [--oracle-lighting 1e-3,1e-4,1e-5]
        [--oracle-reflectance 14] [--no-extrapolation]
        (and the options of --help)
@@ -285,6 +286,7 @@ def main() -> None:
     parser.add_argument("--gram-precision", choices=("float32", "float64"), default=None)
     parser.add_argument("--unresolved-error", type=float, default=None)
     parser.add_argument("--vertex-specular", type=float, default=None)
+    parser.add_argument("--smoothness-huber", type=float, default=None)
     parser.add_argument("--threads", type=int, default=None, help="default: every core")
     parser.add_argument(
         "--oracle-lighting",
@@ -384,6 +386,8 @@ def main() -> None:
         opts.lighting = replace(opts.lighting, smoothness=args.smoothness)
     if args.smoothness_grid is not None:
         opts.lighting = replace(opts.lighting, smoothness_grid=args.smoothness_grid)
+    if args.smoothness_huber is not None:
+        opts.lighting = replace(opts.lighting, smoothness_huber=args.smoothness_huber)
     if args.unresolved_error is not None:
         opts.unresolved_error = args.unresolved_error
     if args.vertex_specular is not None:

@@ -113,6 +113,9 @@ inverse:
   # Laplacian weight of the reweighted passes: first_pass sets it once, from the first pass
   # (one objective for IRLS to descend); each_pass re-measures it on each reweighted Gram.
   reweighted_smoothness: first_pass
+  # Edge-preserving prior (0: quadratic): Huber on the texel differences, threshold this x the
+  # map's mean texel, so a small bright source is not spread over its neighbours.
+  smoothness_huber: 0
   # Arithmetic of the lighting Gram's products. float32: the lighting steps take about 0.8 x
   # as long; the last IRLS pass's map is checked against the exact objective and solved again
   # in float64 if the check fails (docs/benchmarks.md). float64: every product in float64

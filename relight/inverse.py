@@ -273,6 +273,7 @@ def options_from_config(inverse: dict[str, Any], n_materials: int) -> InverseOpt
         holdout_fraction=cfg.pop("holdout_fraction", 0.2),
         reweighted_smoothness=cfg.pop("reweighted_smoothness", "first_pass"),
         gram_precision=cfg.pop("gram_precision", "float32"),
+        smoothness_huber=cfg.pop("smoothness_huber", 0.0),
     )
     return InverseOptions(n_materials=n_materials, lighting=lighting, **cfg)
 

@@ -53,6 +53,7 @@ __all__ = [
     "LightingResult",
     "QPResult",
     "ReweightedSmoothness",
+    "edge_weights",
     "gram",
     "irls_weights",
     "kkt_residual",
@@ -173,6 +174,86 @@ def _texel_edges(n: int) -> tuple[IntArray, IntArray]:
     return a[keep].astype(np.intp), b[keep].astype(np.intp)
 
 
+def _membrane_edges(n: int, angle_weighted: bool) -> tuple[IntArray, IntArray, Float64Array]:
+    """The membrane Laplacian's edges ``(a, b)`` (:func:`_texel_edges`) and their weights."""
+    a, b = _texel_edges(n)
+    if angle_weighted:
+        dirs = sphere.oct_texel_directions(n).reshape(-1, 3)
+        chord = np.linalg.norm(dirs[a] - dirs[b], axis=1)
+        theta = 2.0 * np.arcsin(np.clip(0.5 * chord, 0.0, 1.0))
+        weights = 1.0 / theta**2
+        weights /= weights.mean()
+    else:
+        weights = np.ones(a.size)
+    return a, b, np.asarray(weights, dtype=np.float64)
+
+
+def _weighted_membrane(a: IntArray, b: IntArray, w: Float64Array, n_var: int) -> sp.csr_matrix:
+    """``D^T diag(w) D`` for the difference operator ``D`` with one row ``e_a - e_b`` per edge."""
+    n_edges = a.size
+    edge = np.arange(n_edges)
+    d = sp.csr_matrix(
+        (
+            np.concatenate([np.ones(n_edges), -np.ones(n_edges)]),
+            (np.concatenate([edge, edge]), np.concatenate([a, b])),
+        ),
+        shape=(n_edges, n_var),
+    )
+    delta = sp.csr_matrix(d.T @ sp.diags_array(w) @ d)
+    delta.sum_duplicates()
+    delta.eliminate_zeros()
+    delta.sort_indices()
+    return delta
+
+
+def edge_weights(x: npt.ArrayLike, n: int, huber: float) -> Float64Array:
+    """Huber weights of the membrane prior's edges for the map ``x`` (edge-preserving prior).
+
+    Parameters
+    ----------
+    x : array_like of shape (n, n) or (n^2,)
+        A non-negative texel map (flat index ``j * n + i``).
+    n : int
+        Map side, a positive even integer.
+    huber : float
+        ``c > 0``: the Huber threshold is ``delta = c * mean(x)``.
+
+    Returns
+    -------
+    w : ndarray of shape (2 n^2,), dtype float64
+        ``min(1, delta / |x_a - x_b|)`` per edge of :func:`laplacian` (in its edge order); all
+        1 where ``x`` is 0 everywhere.
+
+    Raises
+    ------
+    ValueError
+        If ``x`` is not of ``n^2`` texels or ``huber`` is not a finite number > 0.
+
+    Notes
+    -----
+    With these weights, ``lambda/2 x'^T (D^T diag(w) D) x'`` majorises ``lambda * sum_e
+    h_delta(x'_a - x'_b)`` (``h_delta`` Huber's function: ``d^2 / 2`` up to ``delta``, linear
+    beyond) up to a constant, touching it at ``x' = x``: an IRLS pass with them descends the
+    Huber-smoothed objective. A small bright source (a sun, a lamp: one texel with half of the
+    map's power) then costs its prior in proportion to its contrast instead of its square, so
+    the prior no longer spreads it over its neighbours.
+    """
+    n_ = _check_map_side(n)
+    v = np.asarray(x, dtype=np.float64).reshape(-1)
+    if v.size != n_ * n_:
+        raise ValueError(f"x has {v.size} texels but expected n^2 = {n_ * n_}")
+    if isinstance(huber, bool) or not (math.isfinite(huber) and huber > 0):
+        raise ValueError(f"huber={huber!r} but expected a finite number > 0")
+    a, b = _texel_edges(n_)
+    delta = huber * float(np.mean(np.maximum(v, 0.0)))
+    diff = np.abs(v[a] - v[b])
+    w = np.ones(a.size)
+    if delta > 0:
+        big = diff > delta
+        w[big] = delta / diff[big]
+    return w
+
+
 def laplacian(
     n: int, *, kind: LaplacianKind | str = LaplacianKind.MEMBRANE, angle_weighted: bool = False
 ) -> sp.csr_matrix:
@@ -230,25 +311,8 @@ def laplacian(
     """
     n_ = _check_map_side(n)
     kind_ = _enum_value(LaplacianKind, kind, "kind")
-    a, b = _texel_edges(n_)
-    n_edges = a.size
-    if angle_weighted:
-        dirs = sphere.oct_texel_directions(n_).reshape(-1, 3)
-        chord = np.linalg.norm(dirs[a] - dirs[b], axis=1)
-        theta = 2.0 * np.arcsin(np.clip(0.5 * chord, 0.0, 1.0))
-        weights = 1.0 / theta**2
-        weights /= weights.mean()
-    else:
-        weights = np.ones(n_edges)
-    edge = np.arange(n_edges)
-    d = sp.csr_matrix(
-        (
-            np.concatenate([np.ones(n_edges), -np.ones(n_edges)]),
-            (np.concatenate([edge, edge]), np.concatenate([a, b])),
-        ),
-        shape=(n_edges, n_ * n_),
-    )
-    delta = sp.csr_matrix(d.T @ sp.diags_array(weights) @ d)
+    a, b, weights = _membrane_edges(n_, angle_weighted)
+    delta = _weighted_membrane(a, b, weights, n_ * n_)
     if kind_ is LaplacianKind.BENDING:
         delta = sp.csr_matrix(delta.T @ delta)
     delta.sum_duplicates()
@@ -1051,6 +1115,12 @@ class LightingOptions:
         at n = 32) without the regulariser. On noise-free rows float32 bounds the fit: on
         exact rows with ``cond(H)`` 1e13 the residual stays at 5.5e-5 where float64 reaches
         1.5e-10; use float64 there.
+    smoothness_huber : float
+        ``0`` (the default): the quadratic membrane prior. ``c > 0``: an edge-preserving
+        (Huber) prior on the texel differences, ``delta = c * mean(L)``: each pass's Laplacian
+        has the edge weights :func:`edge_weights` of the map the pass starts from (the warm
+        start ``x0`` in the first pass, when given; the previous pass's map after it), so a
+        sharp light source is not spread over its neighbours. Membrane only.
     """
 
     smoothness: float = 1e-3
@@ -1067,6 +1137,7 @@ class LightingOptions:
     holdout_fraction: float = 0.2
     reweighted_smoothness: ReweightedSmoothness = ReweightedSmoothness.FIRST_PASS
     gram_precision: GramPrecision = GramPrecision.FLOAT64
+    smoothness_huber: float = 0.0
 
     def __post_init__(self) -> None:
         self.gram_precision = _enum_value(GramPrecision, self.gram_precision, "gram_precision")
@@ -1109,6 +1180,14 @@ class LightingOptions:
                 raise ValueError(f"{name}={value!r} but expected an integer >= 1")
         if not isinstance(self.angle_weighted, bool):
             raise ValueError(f"{self.angle_weighted=} but expected a bool")
+        c = self.smoothness_huber
+        finite = not isinstance(c, bool) and isinstance(c, float | int) and math.isfinite(c)
+        if not (finite and c >= 0):
+            raise ValueError(f"smoothness_huber={c!r} but expected a finite number >= 0")
+        if c > 0 and self.laplacian is LaplacianKind.BENDING:
+            raise ValueError(
+                "smoothness_huber > 0 reweighs the membrane prior's edges but laplacian='bending'"
+            )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -1536,8 +1615,17 @@ def solve_lighting(
     refits = 0
     mixed = opts.gram_precision is GramPrecision.FLOAT32
     q_csr = q.tocsr()
+    huber_edges = opts.smoothness_huber > 0
+    if huber_edges:
+        edge_a, edge_b, edge_base = _membrane_edges(n_, opts.angle_weighted)
+    warm = x0 is not None
     qp: QPResult | None = None
     for k in range(passes):
+        if huber_edges and (k > 0 or warm):
+            # The edge-preserving prior: Huber weights of the map this pass starts from.
+            w_edges = edge_base * edge_weights(x, n_, opts.smoothness_huber)
+            q_csr = _weighted_membrane(edge_a, edge_b, w_edges, n_var)
+            q = q_csr.tocoo()
         weights: Float64Array | ChunkWeights
         if fuse and k > 0:
             x_coef = coefficients(x)

@@ -11,12 +11,13 @@ import scipy.linalg
 import scipy.optimize
 import scipy.sparse as sp
 
-from relight import sphere
+from relight import lighting, sphere
 from relight.haar import haar2d
 from relight.lighting import (
     IRLS,
     LaplacianKind,
     LightingOptions,
+    edge_weights,
     gram,
     kkt_residual,
     laplacian,
@@ -1001,3 +1002,103 @@ class TestGramPrecision:
     def test_unknown_precision_is_refused(self):
         with pytest.raises(ValueError, match="gram_precision"):
             LightingOptions(gram_precision="float16")
+
+
+class TestEdgePreservingPrior:
+    """``LightingOptions.smoothness_huber``: Huber weights on the membrane prior's edges."""
+
+    @staticmethod
+    def huber(d: np.ndarray, delta: float) -> np.ndarray:
+        a = np.abs(d)
+        return np.where(a <= delta, 0.5 * d**2, delta * a - 0.5 * delta**2)
+
+    def test_weights_by_hand(self):
+        n = 4
+        x = np.ones(n * n)
+        x[5] = 17.0  # mean 2, so delta = 0.5 * 2 = 1 and the spike's four edges differ by 16
+        w = edge_weights(x, n, 0.5)
+        a, b = lighting._texel_edges(n)
+        spike = (a == 5) | (b == 5)
+        assert w.shape == (2 * n * n,) and int(spike.sum()) == 4
+        np.testing.assert_allclose(w[spike], 1.0 / 16.0)
+        np.testing.assert_array_equal(w[~spike], 1.0)
+
+    def test_zero_or_constant_map_has_unit_weights(self):
+        np.testing.assert_array_equal(edge_weights(np.zeros((8, 8)), 8, 1.0), 1.0)
+        np.testing.assert_array_equal(edge_weights(np.full((8, 8), 3.0), 8, 1.0), 1.0)
+
+    def test_weighted_quadratic_majorises_huber(self):
+        # h(d') <= h(d) + w / 2 (d'^2 - d^2) with w = min(1, delta / |d|), equality at d' = d.
+        rng = np.random.default_rng(11)
+        n = 8
+        x = rng.gamma(0.5, size=n * n)
+        x[rng.integers(n * n)] += 40.0
+        delta = 1.3 * x.mean()
+        w = edge_weights(x, n, 1.3)
+        a, b = lighting._texel_edges(n)
+        d0 = x[a] - x[b]
+        for _ in range(20):
+            x1 = np.maximum(x + rng.normal(scale=3.0, size=n * n), 0.0)
+            d1 = x1[a] - x1[b]
+            bound = self.huber(d0, delta) + 0.5 * w * (d1**2 - d0**2)
+            assert np.all(self.huber(d1, delta) <= bound + 1e-9)
+        np.testing.assert_allclose(
+            self.huber(d0, delta), self.huber(d0, delta) + 0.5 * w * (d0**2 - d0**2)
+        )
+
+    def test_laplacian_is_the_unit_weight_case(self):
+        n = 8
+        a, b, base = lighting._membrane_edges(n, True)
+        q = lighting._weighted_membrane(a, b, base, n * n)
+        assert abs(q - laplacian(n, angle_weighted=True)).max() < 1e-12
+
+    def test_sun_is_not_spread(self):
+        # Measured (n = 8, 3000 realistic rows, 1 % noise, two passes): prediction error
+        # 0.0379 quadratic against 0.0071 at c = 0.5; map error 0.41 against 0.081; the sun's
+        # texel holds 0.263 and 0.367 of the map's power (truth 0.390).
+        n, rows, clean, y = TestSmoothnessSelection.sunlit(0.01)
+        truth = sky_with_sun(n)
+        k = int(np.argmax(truth))
+        res = {
+            c: solve_lighting(
+                rows, y, np.ones(y.size), n, LightingOptions(irls_iterations=2, smoothness_huber=c)
+            )
+            for c in (0.0, 0.5)
+        }
+        err = {c: rel_err(rows @ r.light.ravel(), clean) for c, r in res.items()}
+        share = {c: r.light.ravel()[k] / r.light.sum() for c, r in res.items()}
+        assert err[0.5] < 0.3 * err[0.0]
+        assert rel_err(res[0.5].light, truth) < 0.3 * rel_err(res[0.0].light, truth)
+        assert share[0.0] < 0.3 < share[0.5] < truth[k] / truth.sum()
+
+    def test_warm_start_sets_the_first_pass_weights(self):
+        n, rows, _, y = TestSmoothnessSelection.sunlit(0.01)
+        one = LightingOptions(irls_iterations=1, smoothness_huber=0.5)
+        quadratic = LightingOptions(irls_iterations=1)
+        cold = solve_lighting(rows, y, np.ones(y.size), n, one)
+        plain = solve_lighting(rows, y, np.ones(y.size), n, quadratic)
+        # Without a warm start the first pass is the quadratic prior's ...
+        np.testing.assert_allclose(cold.light, plain.light, rtol=0, atol=1e-12)
+        # ... with one, its edges are reweighted from it, and the pass minimises that QP.
+        warm = solve_lighting(rows, y, np.ones(y.size), n, one, x0=sky_with_sun(n))
+        assert rel_err(warm.light, sky_with_sun(n)) < 0.5 * rel_err(cold.light, sky_with_sun(n))
+        assert warm.kkt <= 1e-10
+
+    @pytest.mark.parametrize(
+        ("kwargs", "match"),
+        [
+            ({"smoothness_huber": -1.0}, "smoothness_huber=-1.0 but expected a finite number"),
+            ({"smoothness_huber": float("inf")}, "smoothness_huber=inf"),
+            ({"smoothness_huber": True}, "smoothness_huber=True"),
+            ({"smoothness_huber": 1.0, "laplacian": "bending"}, "membrane prior's edges"),
+        ],
+    )
+    def test_invalid(self, kwargs, match):
+        with pytest.raises(ValueError, match=match):
+            LightingOptions(**kwargs)
+
+    def test_edge_weights_errors(self):
+        with pytest.raises(ValueError, match="x has 10 texels but expected n\\^2 = 16"):
+            edge_weights(np.ones(10), 4, 1.0)
+        with pytest.raises(ValueError, match="huber=0 but expected a finite number > 0"):
+            edge_weights(np.ones(16), 4, 0)

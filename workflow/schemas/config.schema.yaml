@@ -291,6 +291,14 @@ properties:
           Laplacian weight of the reweighted passes: set once from the first pass
           (first_pass), or from each pass's reweighted Gram (each_pass, the old behaviour).
         default: first_pass
+      smoothness_huber:
+        type: number
+        minimum: 0
+        description: >-
+          0: the quadratic Laplacian prior. c > 0: an edge-preserving (Huber) prior on the
+          texel differences, threshold c x the map's mean texel, so that a small bright source
+          is not spread over its neighbours.
+        default: 0
       gram_precision:
         type: string
         enum: [float32, float64]
