@@ -1,6 +1,6 @@
 """The albedo the samples allow: a per-vertex fit with the true lights and specular weights.
 
-Usage: python bench/albedo_oracle.py RESULTS/SCENE [RESULTS/SCENE ...]
+Usage: python bench/albedo_oracle.py RESULTS/SCENE [RESULTS/SCENE ...] [--variants]
 
 For a finished synthetic scene (samples, transport and synthetic/ ground truth), the diffuse
 albedo of every vertex is fitted by weighted least squares to its samples, given each photo's
@@ -13,6 +13,9 @@ model's albedo PSNR when ``relight/model.npz`` exists. Where the scene has held-
 also prints the oracle's albedo PSNR in their images, the figure that ``evaluate`` reports as
 "in images" (the held-out views' masked pixels pooled, one scale per channel; vertices no
 sample saw take their neighbours' albedo, as in every render of the product).
+
+``--variants`` prints instead the same fit under the true or the fitted lights and specular
+weights, with the samples' plain or ``unresolved_error`` weights (:func:`variants`).
 """
 
 from __future__ import annotations
@@ -167,11 +170,84 @@ def images(base: Path, mesh: Mesh, est: np.ndarray, albedo: np.ndarray, seen: np
     print(f"  oracle albedo PSNR in the {len(tests)} held-out images: {score['psnr']:.2f} dB")
 
 
+def fitted_light_radiance(base: Path, d: OracleData) -> np.ndarray:
+    """(P, B, 3): every sample's basis radiance under the fitted lights (relight/model.npz)."""
+    fit = np.load(base / "relight" / "model.npz")
+    a = np.zeros((len(d.y), d.rows.n_lobes, 3))
+    for i, sl in enumerate(photo_ranges(d.photo, len(d.names))):
+        hat = haar2d(fit["light"][i].transpose(2, 0, 1)).transpose(1, 2, 0)
+        a[sl] = d.rows.subset(sl).basis_radiance(hat)
+    return a
+
+
+def variants(base: Path) -> None:
+    """The albedo under the true or the fitted lights, specular weights and sample weights.
+
+    Each line fits a free RGB albedo per vertex (weighted least squares, as :func:`oracle`) with
+    the lights of the truth or of the fit (``relight/model.npz``), the specular weights of the
+    truth or of the fit (not the true ones under the fitted lights: those carry the fit's scale
+    per channel, the true weights the truth's), and the samples' confidences either as they are
+    or divided by ``1 + (alpha s / tau)^2`` (``alpha`` 0.5, ``s`` the sharpest lobe's predicted
+    radiance, ``tau`` the residuals' robust scale), the factor of ``inverse.unresolved_error``.
+    It prints the albedo's PSNR per vertex and in the held-out images.
+    """
+    d = load(base)
+    fit = np.load(base / "relight" / "model.npz")
+    n_v, n = d.mesh.n_vertices, d.rows.resolution
+    a_true = np.zeros((len(d.y), d.rows.n_lobes, 3))
+    for i, sl in enumerate(photo_ranges(d.photo, len(d.names))):
+        hat = haar2d(true_light(base, d.names[i], n).transpose(2, 0, 1)).transpose(1, 2, 0)
+        a_true[sl] = d.rows.subset(sl).basis_radiance(hat)
+    a_fit = fitted_light_radiance(base, d)
+    used = d.kappa > 0
+    vertex, albedo = d.vertex, d.truth["albedo"]
+    observed = fit["observed"].astype(bool)
+    print(
+        f"{base.name}: the fit itself, per vertex "
+        f"{psnr_hdr(fit['weights'][observed, 0], albedo[observed], scale=True):.2f} dB"
+    )
+    for light_name, a in (("true", a_true), ("fitted", a_fit)):
+        for spec_name, w in (("true", d.w_true), ("fitted", fit["weights"])):
+            if light_name == "fitted" and spec_name == "true":
+                continue  # the true weights carry the truth's gauge, the fitted lights the fit's
+            for alpha in (0.0, 0.5):
+                wv = w[vertex]
+                specular = np.einsum("pbc,pbc->pc", a[:, 1:], wv[:, 1:])
+                k = np.repeat(d.kappa[:, None], 3, axis=1)
+                if alpha:
+                    sharp = a[:, -1] * wv[:, -1]
+                    resid = d.y - np.einsum("pbc,pbc->pc", a, wv)
+                    tau = 1.4826 * np.median(np.abs(resid[used]))
+                    k = k / (1.0 + (alpha * sharp / tau) ** 2)
+                num, den = np.zeros((n_v, 3)), np.zeros((n_v, 3))
+                np.add.at(num, vertex[used], k[used] * a[used, 0] * (d.y[used] - specular[used]))
+                np.add.at(den, vertex[used], k[used] * a[used, 0] ** 2)
+                seen = np.bincount(vertex[used], minlength=n_v) > 0
+                est = num / np.maximum(den, 1e-300)
+                value = psnr_hdr(est[seen], albedo[seen], scale=True)
+                print(
+                    f"  lights {light_name}, specular {spec_name}, alpha {alpha}: "
+                    f"per vertex {value:.2f} dB;",
+                    end="",
+                )
+                images(base, d.mesh, est, albedo, seen)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("scenes", type=Path, nargs="+")
-    for base in parser.parse_args().scenes:
-        oracle(base)
+    parser.add_argument(
+        "--variants",
+        action="store_true",
+        help="the albedo under true or fitted lights and specular weights, with and without "
+        "the unresolved lobe's sample weights (needs relight/model.npz)",
+    )
+    args = parser.parse_args()
+    for base in args.scenes:
+        if args.variants:
+            variants(base)
+        else:
+            oracle(base)
 
 
 if __name__ == "__main__":

@@ -681,6 +681,8 @@ class TestInvert:
         assert opts.lighting.irls_iterations == 2
         assert opts.lighting.reweighted_smoothness == "first_pass"
         assert opts.lighting.gram_precision == "float32"
+        assert opts.lighting.smoothness_huber == 0.0
+        assert options_from_config({"smoothness_huber": 2}, 2).lighting.smoothness_huber == 2
         old = options_from_config({"reweighted_smoothness": "each_pass"}, 2)
         assert old.lighting.reweighted_smoothness == "each_pass"
         grid = options_from_config({"smoothness_grid": [1e-4, 1e-2], "holdout_fraction": 0.1}, 2)
