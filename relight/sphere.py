@@ -29,6 +29,7 @@ section 2, ALGORITHMS.md sections 1.1-1.3):
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -885,6 +886,23 @@ def latlong_bilinear(img: npt.ArrayLike, dirs: npt.ArrayLike) -> Float64Array:
     return np.asarray(top * (1.0 - fy) + bottom * fy)
 
 
+# latlong_to_oct: the finest sub-texel grid it builds, and the sub-texels evaluated at a time.
+_MAX_FINE = 4096
+_BAND_SAMPLES = 1 << 20
+
+
+def _latlong_block_mean(im: FloatArray, f: int) -> Float64Array:
+    """Solid-angle-weighted means of the ``f x f`` pixel blocks of a lat-long map."""
+    h, w = im.shape[0], im.shape[1]
+    omega = latlong_solid_angles(h, w)
+    rest = im.shape[2:]
+    weighted = (im.astype(np.float64) * omega.reshape(h, w, *(1,) * len(rest))).reshape(
+        h // f, f, w // f, f, *rest
+    )
+    total = omega.reshape(h // f, f, w // f, f).sum(axis=(1, 3))
+    return np.asarray(weighted.sum(axis=(1, 3)) / total.reshape(*total.shape, *(1,) * len(rest)))
+
+
 def latlong_to_oct(img: npt.ArrayLike, n: int, ss: int = 4) -> Float64Array:
     """Resample a lat-long map to texel-mean radiance on an octahedral map.
 
@@ -895,28 +913,60 @@ def latlong_to_oct(img: npt.ArrayLike, n: int, ss: int = 4) -> Float64Array:
     n : int
         Octahedral map size, a positive even integer.
     ss : int, default 4
-        Sub-samples per texel along each axis.
+        Least sub-samples per texel along each axis (more where the lat-long map is finer).
 
     Returns
     -------
     m : ndarray of shape (n, n, C) or (n, n), dtype float64
         ``m[j, i]`` is the solid-angle-weighted mean of :func:`latlong_bilinear` over the
-        ``ss x ss`` sub-texels of texel ``(i, j)`` (:func:`oct_supersample`), i.e. an estimate
-        of the mean radiance over the texel. A constant map stays that constant.
+        sub-texels of texel ``(i, j)`` (:func:`oct_supersample`), i.e. an estimate of the mean
+        radiance over the texel. A constant map stays that constant.
 
     Raises
     ------
     ValueError
         If ``img`` is not a lat-long map, ``n`` not a positive even integer or ``ss`` not a
         positive integer.
+
+    Notes
+    -----
+    The sub-texels must be finer than the map's pixels, or a small bright source (a sun or a
+    lamp in one pixel) is counted by however many sub-texel centres happen to fall near it:
+    with a fixed 4 x 4 the power of a 128 x 256 probe whose brightest pixel holds most of it
+    came out 11.6 % high at ``n = 32`` (grace, docs/benchmarks.md, "Eighteenth session"). So a
+    map much finer than ``4 n`` rows is first averaged over ``f x f`` pixel blocks (the largest
+    ``f`` dividing ``H`` that leaves at least ``4 n`` rows; solid-angle weighted, so the power
+    is kept exactly), and then each texel takes ``max(ss, ceil(8 H' / n))`` sub-samples a side
+    (``H'`` the rows left), about 32 per pixel, capped at ``4096 / n``: a single bright pixel's
+    power is then kept to 0.3 % (tests/test_sphere.py), where 3 H' / n kept it to 3.3 %.
     """
     im = _check_latlong_image(img)
-    dirs, weights = oct_supersample(n, ss)
-    values = latlong_bilinear(im, dirs)
-    wsum = weights.sum(axis=-1)
-    if im.ndim == 3:
-        return np.einsum("jik,jikc->jic", weights, values) / wsum[..., None]
-    return np.einsum("jik,jik->ji", weights, values) / wsum
+    n_ = _check_map_size(n)
+    ss_ = _check_positive_int(ss, "ss")
+    h = im.shape[0]
+    f = max(d for d in range(1, h // (4 * n_) + 1) if h % d == 0) if h >= 8 * n_ else 1
+    if f > 1:
+        im = _latlong_block_mean(im, f)
+    rows = im.shape[0]
+    ss_eff = max(ss_, min(math.ceil(8 * rows / n_), max(1, _MAX_FINE // n_)))
+    fine = n_ * ss_eff
+    omega = oct_solid_angles(fine)
+    centres = _centres_1d(fine)
+    channels = im.shape[2:]
+    out = np.zeros((n_, n_, *channels))
+    band = ss_eff * max(1, _BAND_SAMPLES // (fine * ss_eff))  # whole texel rows per band
+    for r0 in range(0, fine, band):
+        r1 = min(fine, r0 + band)
+        s_, t_ = np.meshgrid(centres, centres[r0:r1], indexing="xy")
+        dirs = oct_decode(np.stack([s_, t_], axis=-1))
+        weighted = latlong_bilinear(im, dirs) * omega[r0:r1].reshape(
+            r1 - r0, fine, *(1,) * len(channels)
+        )
+        k = (r1 - r0) // ss_eff
+        blocks = weighted.reshape(k, ss_eff, n_, ss_eff, *channels).sum(axis=(1, 3))
+        out[r0 // ss_eff : r0 // ss_eff + k] = blocks
+    total = _regroup(omega, n_, ss_eff).sum(axis=-1)
+    return np.asarray(out / total.reshape(n_, n_, *(1,) * len(channels)))
 
 
 def oct_to_latlong(m: npt.ArrayLike, h: int, w: int, ss: int = 2) -> Float64Array:

@@ -678,6 +678,40 @@ class TestLatlongOctConversion:
         ref = np.einsum("jik,jikc->jic", weights, smooth_field(dirs)) / weights.sum(-1)[..., None]
         np.testing.assert_allclose(m, ref, atol=2e-3)
 
+    def test_one_bright_pixel_keeps_its_power(self) -> None:
+        # A 4 x 4 sub-sampling at n = 32 counted such a source by the sub-texel centres near it:
+        # a 128 x 256 probe whose brightest pixel held most of its power came out 11.6 % high.
+        h, w, n = 128, 256, 32
+        omega_ll = sphere.latlong_solid_angles(h, w)
+        omega = sphere.oct_solid_angles(n)
+        rng = np.random.default_rng(4)
+        for _ in range(6):
+            img = np.full((h, w), 0.01)
+            r, c = int(rng.integers(8, h - 8)), int(rng.integers(w))
+            img[r, c] = 1e4
+            power = float(np.sum(img * omega_ll))
+            m = sphere.latlong_to_oct(img, n)
+            assert float(np.sum(m * omega)) == pytest.approx(power, rel=0.01)
+
+    def test_fine_map_is_averaged_over_blocks_first(self) -> None:
+        h, w, n = 1024, 2048, 8
+        img = smooth_field(sphere.latlong_directions(h, w))
+        rng = np.random.default_rng(5)
+        img[rng.integers(h, size=50), rng.integers(w, size=50)] += 500.0
+        omega_ll = sphere.latlong_solid_angles(h, w)[..., None]
+        m = sphere.latlong_to_oct(img, n)
+        power = np.sum(m * sphere.oct_solid_angles(n)[..., None], axis=(0, 1))
+        np.testing.assert_allclose(power, np.sum(img * omega_ll, axis=(0, 1)), rtol=0.01)
+        # The block means keep the power exactly: 32 x 32 blocks leave 32 = 4 n rows.
+        coarse = sphere._latlong_block_mean(img, 32)
+        assert coarse.shape == (32, 64, 3)
+        np.testing.assert_allclose(
+            np.sum(coarse * sphere.latlong_solid_angles(32, 64)[..., None], axis=(0, 1)),
+            np.sum(img * omega_ll, axis=(0, 1)),
+            rtol=1e-12,
+        )
+        np.testing.assert_allclose(m, sphere.latlong_to_oct(coarse, n), rtol=1e-12)
+
     def test_errors(self) -> None:
         with pytest.raises(ValueError, match=r"h=8, w=8 but expected w == 2 \* h"):
             sphere.latlong_to_oct(np.ones((8, 8, 3)), 4)
