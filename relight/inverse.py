@@ -678,6 +678,42 @@ def _prepare(transport: Transport, samples: SampleSet, opts: InverseOptions) -> 
     )
 
 
+class _Kept:
+    """Copies of one outer iteration's state, restored if the next one raises the objective."""
+
+    def __init__(
+        self,
+        iteration: int,
+        light: np.ndarray,
+        a: np.ndarray,
+        c: np.ndarray,
+        beta: np.ndarray,
+        total_scale: np.ndarray,
+        below: np.ndarray,
+        diagnostics: list[dict[str, Any]],
+        active: np.ndarray,
+    ) -> None:
+        self.iteration = iteration
+        self.active = active.copy()
+        self._state = (
+            light.copy(),
+            a.copy(),
+            c.copy(),
+            beta.copy(),
+            total_scale.copy(),
+            below.copy(),
+            [dict(d) for d in diagnostics],
+        )
+
+    def same_structure(self, c: np.ndarray, active: np.ndarray) -> bool:
+        """Whether the materials and the lobes in use are still those of the copy."""
+        return c.shape == self._state[2].shape and np.array_equal(active, self.active)
+
+    def restore(self) -> tuple[Any, ...]:
+        """The copied light, a, c, beta, total scale, lobe counters and lighting diagnostics."""
+        return self._state
+
+
 def _invert(
     transport: Transport,
     samples: SampleSet,
@@ -832,6 +868,7 @@ def _invert(
         _map_tasks(one, range(n_i), workers)
 
     previous = history[-1]["objective"] if history else math.inf
+    kept: _Kept | None = None  # the last iteration's state, for a rise (Stopping)
     converged = False
     iteration = first_iteration - 1
     # The extrapolation's step (options.extrapolation), carried on by a resumed fit.
@@ -1070,13 +1107,30 @@ def _invert(
             if 0 <= decrease < opts.tol:
                 converged = True
                 break
+            if decrease < 0 and kept is not None and kept.same_structure(c, active):
+                # The rule is met by a rise: the fit ends with the previous iteration's
+                # lights and reflectance, the lowest objective it reached.
+                light, a, c, beta, total_scale, below, diagnostics = kept.restore()
+                entry["discarded"] = True
+                log.warning(
+                    "iteration %d: the robust objective rose by %.2g %%: the fit ends with "
+                    "iteration %d's lights and reflectance (robust objective %.6g)",
+                    iteration,
+                    -100 * decrease,
+                    kept.iteration,
+                    previous,
+                )
+                converged = True
+                break
             if decrease < 0:
                 log.warning(
-                    "iteration %d: the robust objective rose by %.2g %% (IRLS reweighting)",
+                    "iteration %d: the robust objective rose by %.2g %% (IRLS reweighting, "
+                    "with the materials or lobes in use changed)",
                     iteration,
                     -100 * decrease,
                 )
         previous = objective
+        kept = _Kept(iteration, light, a, c, beta, total_scale, below, diagnostics, active)
 
     # ---- the unresolved lobes' blending step (options.unresolved_error) -------------------
     unresolved_step: dict[str, Any] = {}

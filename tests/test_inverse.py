@@ -602,6 +602,45 @@ class TestInvert:
         assert seen and set(seen) == {None}
         assert np.all(np.isfinite(res.weights[res.observed]))
 
+    def test_a_rise_of_the_objective_ends_the_fit_with_the_previous_iteration(
+        self, problem, monkeypatch
+    ):
+        """From the third iteration on the lighting step returns rotated maps (a wrong light).
+
+        The rise stops the fit (the rule of a fall below ``tol`` is met by a rise), and the
+        result is the second iteration's: its lights, and a prediction whose objective is the
+        one that iteration logged.
+        """
+        import relight.inverse as inv
+
+        real, calls = inv.solve_lighting, []
+        per_iteration = 3 * problem["samples"].n_photos
+
+        def worse_from_the_third(*args, **kwargs):
+            got = real(*args, **kwargs)
+            calls.append(1)
+            if len(calls) > 2 * per_iteration:
+                return dataclasses.replace(got, light=np.roll(got.light, 3, axis=1))
+            return got
+
+        opts = InverseOptions(
+            n_materials=2, max_iterations=6, tol=1e-9, specular_fraction=0.05, drop_lobe_share=0.0
+        )
+        clean = invert(problem["transport"], problem["samples"], opts)
+        two = invert(
+            problem["transport"], problem["samples"], dataclasses.replace(opts, max_iterations=2)
+        )
+        monkeypatch.setattr(inv, "solve_lighting", worse_from_the_third)
+        res = invert(problem["transport"], problem["samples"], opts)
+        assert res.iterations == 3 and res.converged
+        objectives = [h["objective"] for h in res.history]
+        assert objectives[2] > objectives[1]
+        assert res.history[2]["discarded"] and "discarded" not in res.history[1]
+        # the second iteration's fit, as the run without the wrong light had it
+        np.testing.assert_allclose(objectives[:2], [h["objective"] for h in clean.history[:2]])
+        np.testing.assert_allclose(res.light, two.light, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(res.weights, two.weights, rtol=1e-9, atol=1e-12)
+
     def test_unresolved_error_options_are_checked(self, problem):
         for bad in (-0.1, float("nan"), "1", True):
             with pytest.raises(ValueError, match="unresolved_error"):
