@@ -407,6 +407,8 @@ def main() -> None:
     noise_rms = float(np.sqrt(np.mean((rgb - clean) ** 2)))
     peak_gib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     s = result.seconds
+    # the history entry of the fit returned (the last one, unless it raised the objective)
+    kept = next(h for h in reversed(result.history) if not h.get("discarded"))
     print(
         f"{mesh.n_vertices} vertices, {len(vertex)} samples, {n_photos} photos, "
         f"{args.materials} materials, {len(b)} basis BRDFs ({', '.join(b.names)}), n = {n}, "
@@ -426,8 +428,16 @@ def main() -> None:
         ("inverse total", f"{t_inverse:.1f} s"),
         ("transport + inverse", f"{t_transport + t_inverse:.1f} s"),
         ("outer iterations (converged)", f"{result.iterations} ({result.converged})"),
-        ("final RMSE / noise RMS", f"{result.history[-1]['rmse']:.4g} / {noise_rms:.4g}"),
+        ("final RMSE / noise RMS", f"{kept['rmse']:.4g} / {noise_rms:.4g}"),
     ]
+    if kept is not result.history[-1]:  # the last iteration raised the objective: discarded
+        rows.insert(
+            -1,
+            (
+                "iteration the fit ends with (the next one raised the objective)",
+                str(kept["iteration"]),
+            ),
+        )
     if result.unresolved:  # the returned model's RMSE, after the unresolved lobes' step
         counts = np.bincount(samples.photo[samples.confidence > 0], minlength=n_photos)
         after = float(np.sqrt(counts @ (result.photo_rmse**2).mean(axis=1) / counts.sum()))
