@@ -100,13 +100,10 @@ def true_light(base: Path, name: str, n: int) -> np.ndarray:
 
 def oracle(base: Path) -> None:
     d = load(base)
-    names, photo, vertex, y, kappa = d.names, d.photo, d.vertex, d.y, d.kappa
+    names, vertex, y, kappa = d.names, d.vertex, d.y, d.kappa
     rows, mesh, truth, w_true = d.rows, d.mesh, d.truth, d.w_true
-    n_v, n_b, n = mesh.n_vertices, rows.n_lobes, rows.resolution
-    a = np.zeros((len(y), n_b, 3))
-    for i, sl in enumerate(photo_ranges(photo, len(names))):
-        light = true_light(base, names[i], n)
-        a[sl] = rows.subset(sl).basis_radiance(haar2d(light.transpose(2, 0, 1)).transpose(1, 2, 0))
+    n_v, n = mesh.n_vertices, rows.resolution
+    a = light_radiance(d, np.stack([true_light(base, name, n) for name in names]))
     used = kappa > 0
     pred = np.einsum("pbc,pbc->pc", a, w_true[vertex])
     ratio = y[used].sum(1) / np.maximum(pred[used].sum(1), 1e-12)
@@ -170,12 +167,11 @@ def images(base: Path, mesh: Mesh, est: np.ndarray, albedo: np.ndarray, seen: np
     print(f"  oracle albedo PSNR in the {len(tests)} held-out images: {score['psnr']:.2f} dB")
 
 
-def fitted_light_radiance(base: Path, d: OracleData) -> np.ndarray:
-    """(P, B, 3): every sample's basis radiance under the fitted lights (relight/model.npz)."""
-    fit = np.load(base / "relight" / "model.npz")
+def light_radiance(d: OracleData, lights: np.ndarray) -> np.ndarray:
+    """(P, B, 3): every sample's basis radiance under per-photo octahedral maps (I, n, n, 3)."""
     a = np.zeros((len(d.y), d.rows.n_lobes, 3))
     for i, sl in enumerate(photo_ranges(d.photo, len(d.names))):
-        hat = haar2d(fit["light"][i].transpose(2, 0, 1)).transpose(1, 2, 0)
+        hat = haar2d(lights[i].transpose(2, 0, 1)).transpose(1, 2, 0)
         a[sl] = d.rows.subset(sl).basis_radiance(hat)
     return a
 
@@ -194,11 +190,8 @@ def variants(base: Path) -> None:
     d = load(base)
     fit = np.load(base / "relight" / "model.npz")
     n_v, n = d.mesh.n_vertices, d.rows.resolution
-    a_true = np.zeros((len(d.y), d.rows.n_lobes, 3))
-    for i, sl in enumerate(photo_ranges(d.photo, len(d.names))):
-        hat = haar2d(true_light(base, d.names[i], n).transpose(2, 0, 1)).transpose(1, 2, 0)
-        a_true[sl] = d.rows.subset(sl).basis_radiance(hat)
-    a_fit = fitted_light_radiance(base, d)
+    a_true = light_radiance(d, np.stack([true_light(base, name, n) for name in d.names]))
+    a_fit = light_radiance(d, fit["light"])
     used = d.kappa > 0
     vertex, albedo = d.vertex, d.truth["albedo"]
     observed = fit["observed"].astype(bool)

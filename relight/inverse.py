@@ -1109,7 +1109,7 @@ def _invert(
                 break
             if decrease < 0 and kept is not None and kept.same_structure(c, active):
                 # The rule is met by a rise: the fit ends with the previous iteration's
-                # lights and reflectance, the lowest objective it reached.
+                # lights and reflectance (Stopping, docs/conventions.md).
                 light, a, c, beta, total_scale, below, diagnostics = kept.restore()
                 entry["discarded"] = True
                 log.warning(

@@ -245,6 +245,11 @@ def edge_weights(x: npt.ArrayLike, n: int, huber: float) -> Float64Array:
     if isinstance(huber, bool) or not (math.isfinite(huber) and huber > 0):
         raise ValueError(f"huber={huber!r} but expected a finite number > 0")
     a, b = _texel_edges(n_)
+    return _huber_edge_weights(v, a, b, huber)
+
+
+def _huber_edge_weights(v: Float64Array, a: IntArray, b: IntArray, huber: float) -> Float64Array:
+    """``min(1, delta / |v_a - v_b|)`` per edge, ``delta = huber * mean(max(v, 0))``."""
     delta = huber * float(np.mean(np.maximum(v, 0.0)))
     diff = np.abs(v[a] - v[b])
     w = np.ones(a.size)
@@ -315,9 +320,9 @@ def laplacian(
     delta = _weighted_membrane(a, b, weights, n_ * n_)
     if kind_ is LaplacianKind.BENDING:
         delta = sp.csr_matrix(delta.T @ delta)
-    delta.sum_duplicates()
-    delta.eliminate_zeros()
-    delta.sort_indices()
+        delta.sum_duplicates()
+        delta.eliminate_zeros()
+        delta.sort_indices()
     return delta
 
 
@@ -1623,7 +1628,7 @@ def solve_lighting(
     for k in range(passes):
         if huber_edges and (k > 0 or warm):
             # The edge-preserving prior: Huber weights of the map this pass starts from.
-            w_edges = edge_base * edge_weights(x, n_, opts.smoothness_huber)
+            w_edges = edge_base * _huber_edge_weights(x, edge_a, edge_b, opts.smoothness_huber)
             q_csr = _weighted_membrane(edge_a, edge_b, w_edges, n_var)
             q = q_csr.tocoo()
         weights: Float64Array | ChunkWeights
