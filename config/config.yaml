@@ -98,6 +98,11 @@ inverse:
   # "Seventeenth session").
   vertex_specular: 0.01
   vertex_specular_share: 0.01
+  # After the alternation (and unresolved_error's step), each observed vertex's diffuse albedo
+  # solved freely per channel, the lights and specular weights fixed: a blend of the materials
+  # cannot hold a texture's hue. eval_diffuse +0.63 dB of albedo in the held-out images
+  # (29.73 -> 30.36), eval_glossy +0.08 (docs/benchmarks.md, "Nineteenth session").
+  free_albedo: true
   seed: 0
   # Lighting QP: Laplacian weight (relative to max diag), robust loss, solver limits.
   smoothness: 1.0e-3

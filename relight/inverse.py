@@ -174,6 +174,14 @@ class InverseOptions:
         The share of the predicted radiance (summed over the used samples, as for
         ``drop_lobe_share``) that a lobe needs after the second iteration to get a pure
         specular material.
+    free_albedo : bool
+        After the alternation (and the step of ``unresolved_error``), solve each observed
+        vertex's diffuse albedo freely per channel, the lights and the specular weights fixed:
+        weighted least squares over its samples with their last IRLS weights (and that
+        step's factor), at least 0. A blend of a few material colours cannot hold a texture's
+        variation in hue, and with the lights fixed a vertex's albedo is a problem of its own.
+        The albedo then no longer equals ``beta`` times the materials' (``beta`` and ``c``
+        stay those of the alternation); the gauge is met again on the new albedo.
     """
 
     n_materials: int = 3
@@ -196,6 +204,7 @@ class InverseOptions:
     unresolved_lobes: tuple[int, ...] = ()
     vertex_specular: float = 0.0
     vertex_specular_share: float = 0.01
+    free_albedo: bool = False
 
     def __post_init__(self) -> None:
         if isinstance(self.lighting, dict):
@@ -246,7 +255,7 @@ class InverseOptions:
         self.specular_fraction = (
             tuple(float(v) for v in values) if len(values) > 1 else float(values[0])
         )
-        for name in ("chroma_weighted", "extrapolation"):
+        for name in ("chroma_weighted", "extrapolation", "free_albedo"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name}={getattr(self, name)!r} but expected a bool")
         lobes = self.unresolved_lobes
@@ -374,6 +383,9 @@ class InverseResult:
         The final blending step of ``options.unresolved_error``: ``alpha``, ``lobes``, the
         robust objective (the samples' own weights) before and after it, and its seconds;
         empty where it did not run.
+    free_albedo : dict
+        The step of ``options.free_albedo``: ``vertices`` solved, the robust objective
+        before and after, ``seconds`` ({} when it did not run).
     vertex_specular : dict
         The pure specular materials of ``options.vertex_specular``: the ``iteration`` after
         which they were decided, their ``lobes`` (basis indices, in the order of the last
@@ -400,6 +412,7 @@ class InverseResult:
     start: dict[str, Any] = field(default_factory=dict)
     unresolved: dict[str, Any] = field(default_factory=dict)
     vertex_specular: dict[str, Any] = field(default_factory=dict)
+    free_albedo: dict[str, Any] = field(default_factory=dict)
 
 
 def photo_ranges(photo: np.ndarray, n_photos: int) -> list[slice]:
@@ -1134,11 +1147,13 @@ def _invert(
 
     # ---- the unresolved lobes' blending step (options.unresolved_error) -------------------
     unresolved_step: dict[str, Any] = {}
+    final_factor: npt.NDArray[np.float32] | None = None
     in_use = np.intersect1d(np.array(opts.unresolved_lobes, dtype=np.intp), active)
     if final_step and opts.unresolved_error > 0 and in_use.size:
         t0 = time.perf_counter()
         w = refl.vertex_weights(beta, c)
         factor = model_error_factor(w, in_use)  # fixed for the step's IRLS rounds
+        final_factor = factor
         objective_before, _ = robust(w)
         for _ in range(opts.material_iterations):
             reweight(w)
@@ -1181,6 +1196,50 @@ def _invert(
     a /= scale[None, None, :].astype(np.float32)
     total_scale *= scale
     w = refl.vertex_weights(beta, c)
+    albedo_step: dict[str, Any] = {}
+    if final_step and opts.free_albedo and observed.any():
+        t0 = time.perf_counter()
+        reweight(w)
+        k_ = weights_pc if final_factor is None else weights_pc * final_factor
+        k_ = np.where(used[:, None], k_, 0.0)
+        a0 = a[:, 0].astype(np.float64)
+        rest = y - np.einsum("pbc,pbc->pc", a[:, 1:], w[vertex][:, 1:])
+        num = np.stack(
+            [np.bincount(vertex, k_[:, ch] * a0[:, ch] * rest[:, ch], n_v) for ch in range(3)], 1
+        )
+        den = np.stack([np.bincount(vertex, k_[:, ch] * a0[:, ch] ** 2, n_v) for ch in range(3)], 1)
+        tiny = np.finfo(np.float64).tiny
+        free_v = observed & (den > tiny).all(axis=1)
+        albedo = np.maximum(num / np.maximum(den, tiny), 0.0)
+        if free_v.any():  # the same bound as the blend's (max_albedo_ratio)
+            bound = opts.max_albedo_ratio * np.median(albedo[free_v].mean(axis=1))
+            free_v &= albedo.mean(axis=1) <= bound
+        objective_before, _ = robust(w)
+        w[free_v, 0] = albedo[free_v]
+        # the gauge on the new albedo: every weight and material over s, the lights times s
+        s_ = w[observed, 0].mean(axis=0) / opts.reference_albedo
+        s_ = np.where(s_ > 0, s_, 1.0)
+        w /= s_[None, None, :]
+        c = c / s_[None, None, :]
+        light *= s_[None, None, None, :]
+        a *= s_[None, None, :].astype(np.float32)
+        total_scale /= s_
+        objective_after, _ = robust(w)
+        elapsed = time.perf_counter() - t0
+        seconds["blending"] += elapsed
+        albedo_step = {
+            "vertices": int(free_v.sum()),
+            "objective_before": objective_before,
+            "objective_after": objective_after,
+            "seconds": round(elapsed, 3),
+        }
+        log.info(
+            "inverse: free albedo of %d vertices: robust objective %.6g -> %.6g, %.1f s",
+            albedo_step["vertices"],
+            objective_before,
+            objective_after,
+            elapsed,
+        )
     if observed.any():
         mean_albedo = w[observed, 0].mean(axis=0)
         unmet = [
@@ -1238,6 +1297,7 @@ def _invert(
         extrapolation_step=step,
         unresolved=unresolved_step,
         vertex_specular=specular,
+        free_albedo=albedo_step,
     )
 
 
@@ -1371,6 +1431,7 @@ def run_relight(
         ],
         "start": result.start,
         "unresolved_step": result.unresolved,
+        "free_albedo_step": result.free_albedo,
         "vertex_specular": result.vertex_specular,
         "seconds": {k: round(v, 3) for k, v in result.seconds.items()},
         "options": _options_dict(options),

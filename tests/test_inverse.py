@@ -689,6 +689,52 @@ class TestInvert:
         with pytest.raises(ValueError, match=r"photos \[2\] have no sample"):
             invert(problem["transport"], bad)
 
+    def test_free_albedo_takes_a_hue_the_materials_cannot(self, problem):
+        """The truth's albedo varies in hue within each material (R by up to 40 %, G and B by
+        up to 20 % the other way), which no blend of two colours holds. Freeing each vertex's
+        albedo after the alternation (lights and specular weights fixed) recovers more of it
+        (measured: 30.91 -> 31.98 dB over 20 iterations; the lights took part of the hue in
+        the alternation), meets the gauge again, and lowers the objective (6.99 -> 2.78)."""
+        t: Transport = problem["transport"]
+        s: SampleSet = problem["samples"]
+        rng = np.random.default_rng(8)
+        w_true = problem["w_true"].copy()
+        tint = rng.uniform(-1, 1, size=s.n_vertices)
+        w_true[:, 0] *= 1 + 0.4 * tint[:, None] * np.array([1.0, -0.5, -0.5])
+        rgb = np.zeros_like(s.rgb)
+        for i, sl in enumerate(photo_ranges(s.photo, s.n_photos)):
+            hat = haar2d(problem["lights"][i].transpose(2, 0, 1)).transpose(1, 2, 0)
+            rgb[sl] = t.subset(sl).radiance(hat, w_true[s.vertex[sl]])
+        samples = dataclasses.replace(s, rgb=rgb)
+        opts = InverseOptions(
+            n_materials=2,
+            max_iterations=20,
+            tol=1e-9,
+            lighting=LightingOptions(smoothness=1e-6, irls="none"),
+        )
+        plain = invert(t, samples, opts)
+        freed = invert(t, samples, dataclasses.replace(opts, free_albedo=True))
+        scores = [
+            psnr_hdr(r.weights[r.observed, 0], w_true[r.observed, 0], scale=True)
+            for r in (plain, freed)
+        ]
+        assert scores[1] > scores[0] + 0.5, scores
+        assert plain.free_albedo == {} and freed.free_albedo["vertices"] == freed.observed.sum()
+        step = freed.free_albedo
+        assert step["objective_after"] < 0.5 * step["objective_before"], step
+        np.testing.assert_allclose(freed.weights[freed.observed, 0].mean(axis=0), 0.5, rtol=1e-9)
+        # the alternation is the same; the lights and specular weights differ only by the
+        # gauge's factor per channel
+        assert [(h["objective"], h["rmse"]) for h in freed.history] == [
+            (h["objective"], h["rmse"]) for h in plain.history
+        ]
+        ratio = freed.light / np.where(plain.light > 0, plain.light, np.nan)
+        spread = np.nanmax(ratio, axis=(0, 1, 2)) - np.nanmin(ratio, axis=(0, 1, 2))
+        assert np.all(spread < 1e-9 * np.nanmax(ratio, axis=(0, 1, 2))), spread
+        np.testing.assert_allclose(
+            freed.weights[:, 1:] * np.nanmax(ratio, axis=(0, 1, 2)), plain.weights[:, 1:], rtol=1e-9
+        )
+
     def test_sample_set_checks(self):
         with pytest.raises(ValueError, match="sorted"):
             SampleSet(
@@ -722,6 +768,9 @@ class TestInvert:
         assert opts.lighting.gram_precision == "float32"
         assert opts.lighting.smoothness_huber == 0.0
         assert options_from_config({"smoothness_huber": 2}, 2).lighting.smoothness_huber == 2
+        assert options_from_config({"free_albedo": True}, 2).free_albedo is True
+        with pytest.raises(ValueError, match="free_albedo"):
+            InverseOptions(free_albedo=1)
         old = options_from_config({"reweighted_smoothness": "each_pass"}, 2)
         assert old.lighting.reweighted_smoothness == "each_pass"
         grid = options_from_config({"smoothness_grid": [1e-4, 1e-2], "holdout_fraction": 0.1}, 2)

@@ -246,6 +246,13 @@ properties:
           relative ridge weight on those blending weights. They are added after the second
           iteration, for the lobes with at least vertex_specular_share of the radiance.
         default: 0.01
+      free_albedo:
+        type: boolean
+        description: >
+          After the alternation, solve each observed vertex's diffuse albedo freely per
+          channel with the lights and specular weights fixed (a blend of the materials cannot
+          hold a texture's hue); the gauge is met again on it.
+        default: true
       vertex_specular_share:
         type: number
         minimum: 0
