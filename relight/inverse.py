@@ -431,14 +431,14 @@ def _map_tasks(fn: Callable[[Any], _R], tasks: Sequence[Any], workers: int) -> l
     return map_threads(fn, tasks, workers)
 
 
-def _plausible(c: Float64Array, beta: Float64Array, valid: np.ndarray, ratio: float) -> np.ndarray:
-    """``valid`` less the vertices whose diffuse albedo exceeds ``ratio`` x the median of valid.
+def _plausible(albedo: Float64Array, valid: np.ndarray, ratio: float) -> np.ndarray:
+    """``valid`` less the vertices whose diffuse albedo (V, 3) exceeds ``ratio`` x the median.
 
-    A vertex that sees only texels the lighting left at 0 fits any albedo (data over ~0); one
-    such vertex can outweigh all others in the mean that fixes the gauge (measured on Liberty:
-    one vertex at 1e18 x the median scaled every light by 1e14).
+    The median is over ``valid``, per channel. A vertex that sees only texels the lighting
+    left at 0 fits any albedo (data over ~0); one such vertex can outweigh all others in the
+    mean that fixes the gauge (measured on Liberty: one vertex at 1e18 x the median scaled
+    every light by 1e14).
     """
-    albedo = refl.vertex_weights(beta, c)[:, 0, :]
     if not valid.any():
         return valid
     median = np.median(albedo[valid], axis=0)
@@ -1021,7 +1021,11 @@ def _invert(
                 c,
                 beta,
                 reference_albedo=opts.reference_albedo,
-                valid=_plausible(c, beta, observed & blend.valid, opts.max_albedo_ratio),
+                valid=_plausible(
+                    refl.vertex_weights(beta, c)[:, 0],
+                    observed & blend.valid,
+                    opts.max_albedo_ratio,
+                ),
             )
             c, beta = refl.renormalise(c, beta)
             light /= scale[None, None, None, :]
@@ -1182,7 +1186,7 @@ def _invert(
     # The final gauge over the vertices that end up fitted (the loop's set can be larger: a
     # vertex whose blending weights all went to 0 is no longer observed).
     fitted = observed & (beta > 0).any(axis=1)
-    observed = _plausible(c, beta, fitted, opts.max_albedo_ratio)
+    observed = _plausible(refl.vertex_weights(beta, c)[:, 0], fitted, opts.max_albedo_ratio)
     if (fitted & ~observed).any():
         log.warning(
             "inverse: %d vertices fitted albedos over %g x the median (they see only texels "
@@ -1209,11 +1213,9 @@ def _invert(
         )
         den = np.stack([np.bincount(vertex, k_[:, ch] * a0[:, ch] ** 2, n_v) for ch in range(3)], 1)
         tiny = np.finfo(np.float64).tiny
-        free_v = observed & (den > tiny).all(axis=1)
         albedo = np.maximum(num / np.maximum(den, tiny), 0.0)
-        if free_v.any():  # the same bound as the blend's (max_albedo_ratio)
-            bound = opts.max_albedo_ratio * np.median(albedo[free_v].mean(axis=1))
-            free_v &= albedo.mean(axis=1) <= bound
+        # the blend's bound on a runaway albedo (max_albedo_ratio)
+        free_v = _plausible(albedo, observed & (den > tiny).all(axis=1), opts.max_albedo_ratio)
         objective_before, _ = robust(w)
         w[free_v, 0] = albedo[free_v]
         # the gauge on the new albedo: every weight and material over s, the lights times s
