@@ -182,6 +182,14 @@ class InverseOptions:
         variation in hue, and with the lights fixed a vertex's albedo is a problem of its own.
         The albedo then no longer equals ``beta`` times the materials' (``beta`` and ``c``
         stay those of the alternation); the gauge is met again on the new albedo.
+    free_albedo_iterations : int
+        With ``free_albedo``, most rounds after that step of the lighting step (A, for the
+        free albedo and the specular weights as they are) and the free albedo again, each
+        with the gauge met. They stop when the robust objective falls by less than ``tol`` in
+        a round; a round that raises it is undone. The alternation's blend moves the lights
+        towards what two material colours can explain; these rounds let them follow the free
+        albedo instead (docs/benchmarks.md, "Twentieth session"). 0 (the default here) runs
+        the free albedo step alone.
     """
 
     n_materials: int = 3
@@ -205,6 +213,7 @@ class InverseOptions:
     vertex_specular: float = 0.0
     vertex_specular_share: float = 0.01
     free_albedo: bool = False
+    free_albedo_iterations: int = 0
 
     def __post_init__(self) -> None:
         if isinstance(self.lighting, dict):
@@ -217,6 +226,7 @@ class InverseOptions:
             ("material_iterations", 1),
             ("seed", 0),
             ("threads", 0),
+            ("free_albedo_iterations", 0),
         ):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
@@ -258,6 +268,11 @@ class InverseOptions:
         for name in ("chroma_weighted", "extrapolation", "free_albedo"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name}={getattr(self, name)!r} but expected a bool")
+        if self.free_albedo_iterations and not self.free_albedo:
+            raise ValueError(
+                f"free_albedo_iterations={self.free_albedo_iterations} but free_albedo is off: "
+                "the rounds go on from the free albedo step"
+            )
         lobes = self.unresolved_lobes
         if not isinstance(lobes, list | tuple) or any(
             isinstance(b, bool) or not isinstance(b, int) or b < 1 for b in lobes
@@ -385,7 +400,11 @@ class InverseResult:
         empty where it did not run.
     free_albedo : dict
         The step of ``options.free_albedo``: ``vertices`` solved, the robust objective
-        before and after, ``seconds`` ({} when it did not run).
+        before and after, ``seconds`` ({} when it did not run); with
+        ``options.free_albedo_iterations``, also its ``rounds`` (per round: the robust
+        objective after the lights and after the albedo, the RMSE, the vertices freed, the
+        seconds, ``discarded`` for a round undone), whether they ``converged`` (met the
+        ``tol`` rule, or were stopped by a rise) and the ``objective_final``.
     vertex_specular : dict
         The pure specular materials of ``options.vertex_specular``: the ``iteration`` after
         which they were decided, their ``lobes`` (basis indices, in the order of the last
@@ -880,34 +899,16 @@ def _invert(
 
         _map_tasks(one, range(n_i), workers)
 
-    previous = history[-1]["objective"] if history else math.inf
-    kept: _Kept | None = None  # the last iteration's state, for a rise (Stopping)
-    converged = False
-    iteration = first_iteration - 1
-    # The extrapolation's step (options.extrapolation), carried on by a resumed fit.
-    step = 1.0 if resume is None else resume.extrapolation_step
-    for iteration in range(first_iteration, opts.max_iterations + 1):
-        t_it = time.perf_counter()
-        w = refl.vertex_weights(beta, c)
-        step_seconds: dict[str, float] = {}
+    def lighting_step(w_: Float64Array, first: bool) -> None:
+        """A: every photo's lights for the weights ``w_``, into ``light`` and ``diagnostics``."""
 
-        # ---- A: lighting, per photo and channel -----------------------------------------
-        t0 = time.perf_counter()
-
-        def lighting_task(
-            task: tuple[int, int, LightingOptions],
-            w_: Float64Array = w,
-            light_: Float64Array = light,
-            first: bool = iteration == 1,
-            active_: np.ndarray = active,
-            light_rows_: list[Transport] = light_rows,
-        ) -> LightingResult:
+        def lighting_task(task: tuple[int, int, LightingOptions]) -> LightingResult:
             i_, ch_, lighting_ = task
             sub_ = subsets[i_]
             sl_ = ranges[i_]
             # Densified once per photo and channel, read by every IRLS pass.
-            w_rows = w_[vertex[sl_][sub_], :, ch_][:, active_]
-            rows = light_rows_[i_].combined(w_rows).toarray()
+            w_rows = w_[vertex[sl_][sub_], :, ch_][:, active]
+            rows = light_rows[i_].combined(w_rows).toarray()
             transform: str | None = "haar"
             if rows.shape[0] < n * n:
                 # Fewer rows than texels: synthesising the rows once is cheaper than carrying
@@ -922,7 +923,7 @@ def _invert(
                 kappa[sl_][sub_],
                 n,
                 lighting_,
-                x0=light_[i_, :, :, ch_],
+                x0=light[i_, :, :, ch_],
                 transform=transform,
                 estimate_condition=first,
             )
@@ -948,7 +949,7 @@ def _invert(
             diagnostics[i] = {
                 "rows": len(subsets[i]),
                 "condition": [r.condition for r in results]
-                if iteration == 1
+                if first
                 else diagnostics[i].get("condition"),
                 "kkt": [r.kkt for r in results],
                 "lambda": [r.lambda_ for r in results],
@@ -957,26 +958,39 @@ def _invert(
                 "gram_refits": [r.gram_refits for r in results],
                 "residual_rms": [r.residual_rms * y_scale for r in results],
             }
+
+    def basis_step() -> None:
+        """Every sample's radiance per basis BRDF under the current lights, into ``a``."""
+
+        def basis_task(i_: int) -> None:
+            light_hat = haar2d(light[i_].transpose(2, 0, 1)).transpose(1, 2, 0)
+            if len(active) == n_b:
+                a[ranges[i_]] = per_photo[i_].basis_radiance(light_hat)
+            else:
+                a[ranges[i_], active] = per_photo[i_].basis_radiance(light_hat)
+
+        # One photo per thread: the sparse products release the GIL and write disjoint rows.
+        _map_tasks(basis_task, range(n_i), workers)
+
+    previous = history[-1]["objective"] if history else math.inf
+    kept: _Kept | None = None  # the last iteration's state, for a rise (Stopping)
+    converged = False
+    iteration = first_iteration - 1
+    # The extrapolation's step (options.extrapolation), carried on by a resumed fit.
+    step = 1.0 if resume is None else resume.extrapolation_step
+    for iteration in range(first_iteration, opts.max_iterations + 1):
+        t_it = time.perf_counter()
+        w = refl.vertex_weights(beta, c)
+        step_seconds: dict[str, float] = {}
+
+        # ---- A: lighting, per photo and channel -----------------------------------------
+        t0 = time.perf_counter()
+        lighting_step(w, iteration == 1)
         step_seconds["lighting"] = time.perf_counter() - t0
 
         # ---- basis radiance and IRLS weights of every sample ----------------------------
         t0 = time.perf_counter()
-
-        def basis_task(
-            i_: int,
-            per_photo_: list[Transport] = per_photo,
-            light_: Float64Array = light,
-            active_: np.ndarray = active,
-            a_: npt.NDArray[np.float32] = a,
-        ) -> None:
-            light_hat = haar2d(light_[i_].transpose(2, 0, 1)).transpose(1, 2, 0)
-            if len(active_) == n_b:
-                a_[ranges[i_]] = per_photo_[i_].basis_radiance(light_hat)
-            else:
-                a_[ranges[i_], active_] = per_photo_[i_].basis_radiance(light_hat)
-
-        # One photo per thread: the sparse products release the GIL and write disjoint rows.
-        _map_tasks(basis_task, range(n_i), workers)
+        basis_step()
         reweight(w)
         step_seconds["basis"] = time.perf_counter() - t0
 
@@ -1201,13 +1215,19 @@ def _invert(
     total_scale *= scale
     w = refl.vertex_weights(beta, c)
     albedo_step: dict[str, Any] = {}
-    if final_step and opts.free_albedo and observed.any():
-        t0 = time.perf_counter()
-        reweight(w)
+
+    def free_albedo_step(w_: Float64Array) -> tuple[Float64Array, Float64Array, int]:
+        """Each observed vertex's Lambert weight by weighted least squares (options.free_albedo).
+
+        Returns the new weights and materials and the number of vertices freed. The gauge is
+        met on the new albedo: every weight and material over its mean ``s`` (per channel),
+        the lights, ``a`` and the total scale times it (in place).
+        """
+        reweight(w_)
         k_ = weights_pc if final_factor is None else weights_pc * final_factor
         k_ = np.where(used[:, None], k_, 0.0)
         a0 = a[:, 0].astype(np.float64)
-        rest = y - np.einsum("pbc,pbc->pc", a[:, 1:], w[vertex][:, 1:])
+        rest = y - np.einsum("pbc,pbc->pc", a[:, 1:], w_[vertex][:, 1:])
         num = np.stack(
             [np.bincount(vertex, k_[:, ch] * a0[:, ch] * rest[:, ch], n_v) for ch in range(3)], 1
         )
@@ -1216,32 +1236,93 @@ def _invert(
         albedo = np.maximum(num / np.maximum(den, tiny), 0.0)
         # the blend's bound on a runaway albedo (max_albedo_ratio)
         free_v = _plausible(albedo, observed & (den > tiny).all(axis=1), opts.max_albedo_ratio)
-        objective_before, _ = robust(w)
-        w[free_v, 0] = albedo[free_v]
+        out = w_.copy()
+        out[free_v, 0] = albedo[free_v]
         # the gauge on the new albedo: every weight and material over s, the lights times s
-        s_ = w[observed, 0].mean(axis=0) / opts.reference_albedo
+        s_ = out[observed, 0].mean(axis=0) / opts.reference_albedo
         s_ = np.where(s_ > 0, s_, 1.0)
-        w /= s_[None, None, :]
-        c = c / s_[None, None, :]
-        light *= s_[None, None, None, :]
-        a *= s_[None, None, :].astype(np.float32)
-        total_scale /= s_
+        out /= s_[None, None, :]
+        light[...] *= s_[None, None, None, :]
+        a[...] *= s_[None, None, :].astype(np.float32)
+        total_scale[...] /= s_
+        return out, c / s_[None, None, :], int(free_v.sum())
+
+    if final_step and opts.free_albedo and observed.any():
+        t0 = time.perf_counter()
+        objective_before, _ = robust(w)
+        w, c, n_free = free_albedo_step(w)
         objective_after, _ = robust(w)
         elapsed = time.perf_counter() - t0
         seconds["blending"] += elapsed
         albedo_step = {
-            "vertices": int(free_v.sum()),
+            "vertices": n_free,
             "objective_before": objective_before,
             "objective_after": objective_after,
             "seconds": round(elapsed, 3),
         }
         log.info(
             "inverse: free albedo of %d vertices: robust objective %.6g -> %.6g, %.1f s",
-            albedo_step["vertices"],
+            n_free,
             objective_before,
             objective_after,
             elapsed,
         )
+        # ---- rounds of lighting and the free albedo (options.free_albedo_iterations) ------
+        rounds: list[dict[str, Any]] = []
+        last = objective_after
+        rounds_converged = opts.free_albedo_iterations == 0
+        for round_ in range(1, opts.free_albedo_iterations + 1):
+            t_r = time.perf_counter()
+            before = (light.copy(), a.copy(), c.copy(), w, total_scale.copy(), list(diagnostics))
+            t0 = time.perf_counter()
+            lighting_step(w, False)
+            seconds["lighting"] += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            basis_step()
+            objective_lights, _ = robust(w)
+            seconds["basis"] += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            w, c, n_free = free_albedo_step(w)
+            objective, sq = robust(w)
+            seconds["blending"] += time.perf_counter() - t0
+            entry = {
+                "round": round_,
+                "objective_lights": objective_lights,
+                "objective": objective,
+                "rmse": math.sqrt(sq / (3 * int(used.sum()))) * y_scale,
+                "vertices": n_free,
+                "total_seconds": round(time.perf_counter() - t_r, 3),
+            }
+            rounds.append(entry)
+            log.info(
+                "free albedo round %d: robust objective %.6g after the lights, %.6g after the "
+                "albedo, RMSE %.4g, %.1f s",
+                round_,
+                objective_lights,
+                objective,
+                entry["rmse"],
+                entry["total_seconds"],
+            )
+            decrease = (last - objective) / last if last > 0 else 0.0
+            if decrease < 0:
+                light, a, c, w, total_scale, diagnostics = before
+                entry["discarded"] = True
+                log.warning(
+                    "free albedo round %d: the robust objective rose by %.2g %%: the fit ends "
+                    "with the round before",
+                    round_,
+                    -100 * decrease,
+                )
+                rounds_converged = True
+                break
+            last = objective
+            if decrease < opts.tol:
+                rounds_converged = True
+                break
+        if opts.free_albedo_iterations:
+            albedo_step["rounds"] = rounds
+            albedo_step["converged"] = rounds_converged
+            albedo_step["objective_final"] = last
     if observed.any():
         mean_albedo = w[observed, 0].mean(axis=0)
         unmet = [

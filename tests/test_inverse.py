@@ -689,12 +689,11 @@ class TestInvert:
         with pytest.raises(ValueError, match=r"photos \[2\] have no sample"):
             invert(problem["transport"], bad)
 
-    def test_free_albedo_takes_a_hue_the_materials_cannot(self, problem):
-        """The truth's albedo varies in hue within each material (R by up to 40 %, G and B by
-        up to 20 % the other way), which no blend of two colours holds. Freeing each vertex's
-        albedo after the alternation (lights and specular weights fixed) recovers more of it
-        (measured: 30.91 -> 31.98 dB over 20 iterations; the lights took part of the hue in
-        the alternation), meets the gauge again, and lowers the objective (6.99 -> 2.78)."""
+    @pytest.fixture
+    def hued(self, problem):
+        """The problem's samples re-rendered with a hue texture no blend of two colours holds
+        (R by up to 40 %, G and B by up to 20 % the other way), and the options of the tests
+        of the free albedo."""
         t: Transport = problem["transport"]
         s: SampleSet = problem["samples"]
         rng = np.random.default_rng(8)
@@ -705,13 +704,24 @@ class TestInvert:
         for i, sl in enumerate(photo_ranges(s.photo, s.n_photos)):
             hat = haar2d(problem["lights"][i].transpose(2, 0, 1)).transpose(1, 2, 0)
             rgb[sl] = t.subset(sl).radiance(hat, w_true[s.vertex[sl]])
-        samples = dataclasses.replace(s, rgb=rgb)
         opts = InverseOptions(
             n_materials=2,
             max_iterations=20,
             tol=1e-9,
             lighting=LightingOptions(smoothness=1e-6, irls="none"),
+            free_albedo=True,
         )
+        return {"samples": dataclasses.replace(s, rgb=rgb), "w_true": w_true, "opts": opts}
+
+    def test_free_albedo_takes_a_hue_the_materials_cannot(self, problem, hued):
+        """The truth's albedo varies in hue within each material (the ``hued`` fixture), which
+        no blend of two colours holds. Freeing each vertex's albedo after the alternation
+        (lights and specular weights fixed) recovers more of it (measured: 30.91 -> 31.98 dB
+        over 20 iterations; the lights took part of the hue in the alternation), meets the
+        gauge again, and lowers the objective (6.99 -> 2.78)."""
+        t: Transport = problem["transport"]
+        samples, w_true = hued["samples"], hued["w_true"]
+        opts = dataclasses.replace(hued["opts"], free_albedo=False)
         plain = invert(t, samples, opts)
         freed = invert(t, samples, dataclasses.replace(opts, free_albedo=True))
         scores = [
@@ -734,6 +744,78 @@ class TestInvert:
         np.testing.assert_allclose(
             freed.weights[:, 1:] * np.nanmax(ratio, axis=(0, 1, 2)), plain.weights[:, 1:], rtol=1e-9
         )
+
+    def test_free_albedo_rounds_let_the_lights_follow_the_albedo(self, problem, hued):
+        """Rounds of the lighting step and the free albedo after that step lower the objective
+        in every round, meet the gauge, leave the alternation as it was and recover more of
+        the hue (measured: 31.98 -> 32.55 dB; objective 2.78 -> 1.96 in 8 rounds)."""
+        t: Transport = problem["transport"]
+        w_true = hued["w_true"]
+        once = invert(t, hued["samples"], hued["opts"])
+        more = invert(
+            t, hued["samples"], dataclasses.replace(hued["opts"], free_albedo_iterations=8)
+        )
+        scores = [
+            psnr_hdr(r.weights[r.observed, 0], w_true[r.observed, 0], scale=True)
+            for r in (once, more)
+        ]
+        assert scores[1] > scores[0] + 0.3, scores
+        assert "rounds" not in once.free_albedo
+        step = more.free_albedo
+        objectives = [step["objective_after"]] + [r["objective"] for r in step["rounds"]]
+        assert len(step["rounds"]) == 8 and not step["converged"]  # tol 1e-9: the cap ends it
+        assert np.all(np.diff(objectives) < 0), objectives
+        assert step["objective_final"] == objectives[-1] < 0.8 * objectives[0], objectives
+        assert step["objective_after"] == once.free_albedo["objective_after"]
+        np.testing.assert_allclose(more.weights[more.observed, 0].mean(axis=0), 0.5, rtol=1e-9)
+        assert [(h["objective"], h["rmse"]) for h in more.history] == [
+            (h["objective"], h["rmse"]) for h in once.history
+        ]
+        # the lights moved (beyond the gauge's factor per channel)
+        ratio = more.light / np.where(once.light > 0, once.light, np.nan)
+        spread = np.nanmax(ratio, axis=(0, 1, 2)) - np.nanmin(ratio, axis=(0, 1, 2))
+        assert np.all(spread > 1e-3), spread
+
+    def test_free_albedo_rounds_stop_by_tol_and_undo_a_rise(self, problem, hued, monkeypatch):
+        """With ``tol`` 1e-2 the rounds stop before the cap; a round whose lights
+        raise the objective (maps rotated from the second round's on) is undone: the result
+        is the first round's."""
+        import relight.inverse as inv
+
+        t: Transport = problem["transport"]
+        opts = dataclasses.replace(hued["opts"], free_albedo_iterations=50)
+        ruled = invert(t, hued["samples"], dataclasses.replace(opts, tol=1e-2))
+        step = ruled.free_albedo
+        assert step["converged"] and len(step["rounds"]) < 50
+        last = step["rounds"][-1]
+        before = (
+            step["rounds"][-2]["objective"] if len(step["rounds"]) > 1 else step["objective_after"]
+        )
+        assert 0 <= (before - last["objective"]) / before < 1e-2
+        real, calls = inv.solve_lighting, []
+
+        def counted(*args, **kwargs):
+            calls.append(1)
+            return real(*args, **kwargs)
+
+        monkeypatch.setattr(inv, "solve_lighting", counted)
+        one = invert(t, hued["samples"], dataclasses.replace(opts, free_albedo_iterations=1))
+        through_the_first_round = len(calls)
+        calls.clear()
+
+        def worse_in_the_second_round(*args, **kwargs):
+            got = counted(*args, **kwargs)
+            if len(calls) > through_the_first_round:
+                return dataclasses.replace(got, light=np.roll(got.light, 3, axis=1))
+            return got
+
+        monkeypatch.setattr(inv, "solve_lighting", worse_in_the_second_round)
+        res = invert(t, hued["samples"], dataclasses.replace(opts, free_albedo_iterations=3))
+        rounds = res.free_albedo["rounds"]
+        assert len(rounds) == 2 and rounds[1]["discarded"] and res.free_albedo["converged"]
+        assert rounds[1]["objective"] > rounds[0]["objective"] == res.free_albedo["objective_final"]
+        np.testing.assert_allclose(res.light, one.light, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(res.weights, one.weights, rtol=1e-9, atol=1e-12)
 
     def test_sample_set_checks(self):
         with pytest.raises(ValueError, match="sorted"):
@@ -771,6 +853,13 @@ class TestInvert:
         assert options_from_config({"free_albedo": True}, 2).free_albedo is True
         with pytest.raises(ValueError, match="free_albedo"):
             InverseOptions(free_albedo=1)
+        for bad in (-1, 1.5, True):
+            with pytest.raises(ValueError, match="free_albedo_iterations"):
+                InverseOptions(free_albedo=True, free_albedo_iterations=bad)
+        with pytest.raises(ValueError, match="free_albedo is off"):
+            InverseOptions(free_albedo_iterations=3)
+        rounds = options_from_config({"free_albedo": True, "free_albedo_iterations": 4}, 2)
+        assert rounds.free_albedo_iterations == 4
         old = options_from_config({"reweighted_smoothness": "each_pass"}, 2)
         assert old.lighting.reweighted_smoothness == "each_pass"
         grid = options_from_config({"smoothness_grid": [1e-4, 1e-2], "holdout_fraction": 0.1}, 2)
