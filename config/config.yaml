@@ -103,6 +103,12 @@ inverse:
   # cannot hold a texture's hue. eval_diffuse +0.63 dB of albedo in the held-out images
   # (29.73 -> 30.36), eval_glossy +0.08 (docs/benchmarks.md, "Nineteenth session").
   free_albedo: true
+  # Then rounds of the lighting step (for the free albedo) and the free albedo again, to the
+  # tol rule: the lights follow the free albedo instead of what a blend of the materials
+  # explains. eval_diffuse (13 rounds): light direction 7.54 -> 4.55 degrees, albedo in
+  # the held-out images 30.36 -> 30.65 dB; eval_glossy (7 rounds) 29.06 -> 29.59
+  # (docs/benchmarks.md, "Twentieth session").
+  free_albedo_iterations: 30
   seed: 0
   # Lighting QP: Laplacian weight (relative to max diag), robust loss, solver limits.
   smoothness: 1.0e-3

@@ -253,6 +253,14 @@ properties:
           channel with the lights and specular weights fixed (a blend of the materials cannot
           hold a texture's hue); the gauge is met again on it.
         default: true
+      free_albedo_iterations:
+        type: integer
+        minimum: 0
+        description: >
+          With free_albedo, most rounds after that step of the lighting step and the free
+          albedo again; they stop when the robust objective falls by less than tol in a round
+          (a round that raises it is undone). 0 runs the free albedo step alone.
+        default: 30
       vertex_specular_share:
         type: number
         minimum: 0
