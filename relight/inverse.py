@@ -183,13 +183,13 @@ class InverseOptions:
         The albedo then no longer equals ``beta`` times the materials' (``beta`` and ``c``
         stay those of the alternation); the gauge is met again on the new albedo.
     free_albedo_iterations : int
-        With ``free_albedo``, most rounds after that step of the lighting step (A, for the
-        free albedo and the specular weights as they are) and the free albedo again, each
-        with the gauge met. They stop when the robust objective falls by less than ``tol`` in
-        a round; a round that raises it is undone. The alternation's blend moves the lights
-        towards what two material colours can explain; these rounds let them follow the free
-        albedo instead (docs/benchmarks.md, "Twentieth session"). 0 (the default here) runs
-        the free albedo step alone.
+        With ``free_albedo``, the most rounds that follow its step: each is the lighting step
+        (A, for the free albedo and the specular weights as they are), then the free albedo
+        again, with the gauge met. They stop when the robust objective falls by less than
+        ``tol`` in a round; a round that raises it is undone and ends them. The alternation's
+        lights are those that a blend of a few material colours explains best; in these
+        rounds they follow the free albedo instead (docs/benchmarks.md, "Twentieth
+        session"). 0 (the default here) runs the free albedo step alone.
     """
 
     n_materials: int = 3
