@@ -34,7 +34,15 @@ from relight.metrics import psnr_hdr
 
 from . import cases
 from .conftest import Corpus, full_only, levels
-from .scene import Fit, default_options, nonfinite, quantise
+from .scene import (
+    Fit,
+    default_options,
+    fit,
+    multiplicative_noise,
+    nonfinite,
+    outliers,
+    quantise,
+)
 
 #: Largest acceptable condition estimate of a lighting system (measured: 2.3e4-5.2e4).
 MAX_CONDITION = 1e6
@@ -481,6 +489,46 @@ class TestPrecision:
         diff = np.abs(f32.result.light - f64.result.light).max()
         assert diff <= 0.05 * f64.result.light.max(), diff
         assert f32.result.light.dtype == np.float64  # the solver works in float64 either way
+
+
+@pytest.mark.xdist_group("stress_free_albedo")
+class TestFreeAlbedoRounds:
+    """The workflow's last steps, the free albedo and its rounds of lights and albedo
+    (``free_albedo``, ``free_albedo_iterations`` 30), on the clean observations, 5 % image
+    noise and 10 % outlier pixels.
+
+    Bounds: finite; the gauge met again (mean albedo 0.5 per channel); the rounds ended by
+    their rule before the cap, their objective no higher than the free albedo step's; the
+    albedo PSNR within 0.5 dB of the fit without the two steps and the irradiance error within
+    0.02 of it (measured: 27.90 -> 28.00, 26.93 -> 26.94 and 12.43 -> 12.41 dB; 0.107 ->
+    0.103, 0.110 -> 0.109, 0.122 -> 0.122; 4 and 7 rounds, and on the outliers one round,
+    undone: it raised the objective by 0.007 %).
+    """
+
+    @pytest.mark.parametrize("case", ["clean", "noise 5 %", "outliers 10 %"])
+    def test_rounds(self, corpus: Corpus, report, case: str) -> None:
+        s = corpus.scene
+        plain = {
+            "clean": corpus.clean,
+            "noise 5 %": lambda: corpus.sweep("noise", 0.05),
+            "outliers 10 %": lambda: corpus.sweep("outliers", 0.1),
+        }[case]()
+        rgb = {
+            "clean": lambda: s.clean,
+            "noise 5 %": lambda: multiplicative_noise(s.clean, 0.05, seed=7),
+            "outliers 10 %": lambda: outliers(s.clean, 0.1, seed=8)[0],
+        }[case]()
+        opts = default_options(free_albedo=True, free_albedo_iterations=30)
+        f = corpus.fit(("free albedo rounds", case), lambda: fit(s, rgb, options=opts))
+        report("free albedo rounds", case, f)
+        check_finite(f)
+        res = f.result
+        np.testing.assert_allclose(res.weights[res.observed, 0].mean(axis=0), 0.5, rtol=1e-6)
+        step = res.free_albedo
+        assert step["converged"] and 1 <= len(step["rounds"]) < 30, step["rounds"]
+        assert step["objective_final"] <= step["objective_after"], step
+        assert f.albedo_psnr >= plain.albedo_psnr - 0.5, (f.albedo_psnr, plain.albedo_psnr)
+        assert f.light_error <= plain.light_error + 0.02, (f.light_error, plain.light_error)
 
 
 def test_fast_subset_is_a_subset() -> None:
