@@ -189,7 +189,8 @@ class InverseOptions:
         ``tol`` in a round; a round that raises it is undone and ends them. The alternation's
         lights are those that a blend of a few material colours explains best; in these
         rounds they follow the free albedo instead (docs/benchmarks.md, "Twentieth
-        session"). 0 (the default here) runs the free albedo step alone.
+        session"). 0 (the default here) runs the free albedo step alone; without
+        ``free_albedo`` there are no rounds.
     """
 
     n_materials: int = 3
@@ -268,11 +269,6 @@ class InverseOptions:
         for name in ("chroma_weighted", "extrapolation", "free_albedo"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name}={getattr(self, name)!r} but expected a bool")
-        if self.free_albedo_iterations and not self.free_albedo:
-            raise ValueError(
-                f"free_albedo_iterations={self.free_albedo_iterations} but free_albedo is off: "
-                "the rounds go on from the free albedo step"
-            )
         lobes = self.unresolved_lobes
         if not isinstance(lobes, list | tuple) or any(
             isinstance(b, bool) or not isinstance(b, int) or b < 1 for b in lobes

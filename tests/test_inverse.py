@@ -775,6 +775,9 @@ class TestInvert:
         ratio = more.light / np.where(once.light > 0, once.light, np.nan)
         spread = np.nanmax(ratio, axis=(0, 1, 2)) - np.nanmin(ratio, axis=(0, 1, 2))
         assert np.all(spread > 1e-3), spread
+        # without the free albedo there are no rounds (a scene may switch it off alone)
+        off = dataclasses.replace(hued["opts"], free_albedo=False, free_albedo_iterations=8)
+        assert invert(t, hued["samples"], off).free_albedo == {}
 
     def test_free_albedo_rounds_stop_by_tol_and_undo_a_rise(self, problem, hued, monkeypatch):
         """With ``tol`` 1e-2 the rounds stop before the cap; a round whose lights
@@ -856,10 +859,10 @@ class TestInvert:
         for bad in (-1, 1.5, True):
             with pytest.raises(ValueError, match="free_albedo_iterations"):
                 InverseOptions(free_albedo=True, free_albedo_iterations=bad)
-        with pytest.raises(ValueError, match="free_albedo is off"):
-            InverseOptions(free_albedo_iterations=3)
         rounds = options_from_config({"free_albedo": True, "free_albedo_iterations": 4}, 2)
         assert rounds.free_albedo_iterations == 4
+        off = options_from_config({"free_albedo": False, "free_albedo_iterations": 30}, 2)
+        assert off.free_albedo is False and off.free_albedo_iterations == 30
         old = options_from_config({"reweighted_smoothness": "each_pass"}, 2)
         assert old.lighting.reweighted_smoothness == "each_pass"
         grid = options_from_config({"smoothness_grid": [1e-4, 1e-2], "holdout_fraction": 0.1}, 2)

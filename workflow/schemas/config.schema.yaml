@@ -257,9 +257,10 @@ properties:
         type: integer
         minimum: 0
         description: >
-          With free_albedo, most rounds after that step of the lighting step and the free
-          albedo again; they stop when the robust objective falls by less than tol in a round
-          (a round that raises it is undone). 0 runs the free albedo step alone.
+          With free_albedo, the most rounds that follow its step, each the lighting step and
+          then the free albedo again; they stop when the robust objective falls by less than
+          tol in a round (a round that raises it is undone). 0 runs the free albedo step
+          alone; without free_albedo there are no rounds.
         default: 30
       vertex_specular_share:
         type: number
