@@ -1266,7 +1266,7 @@ def _invert(
         # ---- rounds of lighting and the free albedo (options.free_albedo_iterations) ------
         rounds: list[dict[str, Any]] = []
         last = objective_after
-        rounds_converged = opts.free_albedo_iterations == 0
+        rounds_converged = False
         for round_ in range(1, opts.free_albedo_iterations + 1):
             t_r = time.perf_counter()
             before = (light.copy(), a.copy(), c.copy(), w, total_scale.copy(), list(diagnostics))

@@ -60,14 +60,24 @@ def clean(scene: Scene) -> Fit:
     return fit(scene, scene.clean)
 
 
+def noisy_observations(scene: Scene, sigma: float) -> np.ndarray:
+    """The observations of :func:`noise` (seeded)."""
+    return multiplicative_noise(scene.clean, sigma, seed=7)
+
+
+def outlier_observations(scene: Scene, fraction: float) -> tuple[np.ndarray, np.ndarray]:
+    """The observations of :func:`outlier_pixels` and which samples are outliers (seeded)."""
+    return outliers(scene.clean, fraction, seed=8)
+
+
 def noise(scene: Scene, sigma: float) -> Fit:
     """Multiplicative Gaussian image noise of relative RMS ``sigma``."""
-    return fit(scene, multiplicative_noise(scene.clean, sigma, seed=7))
+    return fit(scene, noisy_observations(scene, sigma))
 
 
 def outlier_pixels(scene: Scene, fraction: float) -> Fit:
     """``fraction`` of the samples are shadows (x 0-0.2) or highlights (x 3-5); 0.5 % noise."""
-    rgb, hit = outliers(scene.clean, fraction, seed=8)
+    rgb, hit = outlier_observations(scene, fraction)
     f = fit(scene, rgb)
     # the fit against the clean data on the inlier samples: what IRLS should recover
     res = f.result

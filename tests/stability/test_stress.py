@@ -34,15 +34,7 @@ from relight.metrics import psnr_hdr
 
 from . import cases
 from .conftest import Corpus, full_only, levels
-from .scene import (
-    Fit,
-    default_options,
-    fit,
-    multiplicative_noise,
-    nonfinite,
-    outliers,
-    quantise,
-)
+from .scene import Fit, default_options, fit, nonfinite, quantise
 
 #: Largest acceptable condition estimate of a lighting system (measured: 2.3e4-5.2e4).
 MAX_CONDITION = 1e6
@@ -505,22 +497,20 @@ class TestFreeAlbedoRounds:
     undone: it raised the objective by 0.007 %).
     """
 
-    @pytest.mark.parametrize("case", ["clean", "noise 5 %", "outliers 10 %"])
-    def test_rounds(self, corpus: Corpus, report, case: str) -> None:
+    @pytest.mark.parametrize(
+        ("kind", "level"), [("clean", 0.0), ("noise", 0.05), ("outliers", 0.1)]
+    )
+    def test_rounds(self, corpus: Corpus, report, kind: str, level: float) -> None:
         s = corpus.scene
-        plain = {
-            "clean": corpus.clean,
-            "noise 5 %": lambda: corpus.sweep("noise", 0.05),
-            "outliers 10 %": lambda: corpus.sweep("outliers", 0.1),
-        }[case]()
+        plain = corpus.clean() if kind == "clean" else corpus.sweep(kind, level)
         rgb = {
             "clean": lambda: s.clean,
-            "noise 5 %": lambda: multiplicative_noise(s.clean, 0.05, seed=7),
-            "outliers 10 %": lambda: outliers(s.clean, 0.1, seed=8)[0],
-        }[case]()
+            "noise": lambda: cases.noisy_observations(s, level),
+            "outliers": lambda: cases.outlier_observations(s, level)[0],
+        }[kind]()
         opts = default_options(free_albedo=True, free_albedo_iterations=30)
-        f = corpus.fit(("free albedo rounds", case), lambda: fit(s, rgb, options=opts))
-        report("free albedo rounds", case, f)
+        f = corpus.fit(("free albedo rounds", kind, level), lambda: fit(s, rgb, options=opts))
+        report("free albedo rounds", f"{kind} {pct(level)}", f)
         check_finite(f)
         res = f.result
         np.testing.assert_allclose(res.weights[res.observed, 0].mean(axis=0), 0.5, rtol=1e-6)
