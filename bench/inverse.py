@@ -359,6 +359,8 @@ def main() -> None:
     )
     # The workflow's defaults (config/config.yaml), which is what a user's run solves with.
     defaults = yaml.safe_load((ROOT / "config" / "config.yaml").read_text())["inverse"]
+    # Its samples are the model's own predictions at the vertices: no footprint blurs them.
+    defaults["albedo_deblur"] = False
     if args.irls is not None:
         defaults["irls"] = args.irls
     if args.irls_iterations is not None:

@@ -109,6 +109,15 @@ inverse:
   # the held-out images 30.36 -> 30.65 dB; eval_glossy (7 rounds) 29.06 -> 29.59
   # (docs/benchmarks.md, "Twentieth session").
   free_albedo_iterations: 30
+  # Last, the footprint's blur taken out of the free albedo: a sample averages its photo over a
+  # footprint, so a vertex's samples see it blended with its 1-ring. The blur per vertex comes
+  # from its samples' footprints (samples.footprint_scale, psf_px), the regularisation from
+  # each vertex's least-squares variance. Albedo in the held-out images: eval_glossy
+  # 29.59 -> 30.05 dB, eval_diffuse 30.65 -> 31.02, eval_glossy_noisy unchanged
+  # (docs/benchmarks.md, "Twenty-first session").
+  albedo_deblur: true
+  # The photos' point spread for albedo_deblur (a Gaussian's standard deviation, pixels).
+  psf_px: 0.5
   seed: 0
   # Lighting QP: Laplacian weight (relative to max diag), robust loss, solver limits.
   smoothness: 1.0e-3

@@ -191,6 +191,20 @@ class InverseOptions:
         rounds they follow the free albedo instead (docs/benchmarks.md, "Twentieth
         session"). 0 (the default here) runs the free albedo step alone; without
         ``free_albedo`` there are no rounds.
+    albedo_deblur : bool
+        With ``free_albedo``, last, undo the footprint's blur of the free albedo: a sample
+        averages its photo over a footprint, so a vertex's samples see a blend of it and its
+        1-ring (:mod:`relight.deblur`). The blur per vertex comes from its samples'
+        footprints (``SampleSet.footprint_px``, ``footprint_scale``, ``psf_px``), the
+        regularisation from each vertex's least-squares variance; the gauge is met again.
+        Needs the samples' footprints and the mesh's faces (:func:`invert`'s ``faces``); it
+        is skipped, and says so, without them.
+    footprint_scale : float
+        The samples stage's ``footprint_scale`` that drew the footprints (for
+        ``albedo_deblur``).
+    psf_px : float
+        The photos' point spread, a Gaussian's standard deviation in pixels (for
+        ``albedo_deblur``).
     """
 
     n_materials: int = 3
@@ -215,6 +229,9 @@ class InverseOptions:
     vertex_specular_share: float = 0.01
     free_albedo: bool = False
     free_albedo_iterations: int = 0
+    albedo_deblur: bool = False
+    footprint_scale: float = 0.5
+    psf_px: float = 0.5
 
     def __post_init__(self) -> None:
         if isinstance(self.lighting, dict):
@@ -243,6 +260,8 @@ class InverseOptions:
             "unresolved_error",
             "vertex_specular",
             "vertex_specular_share",
+            "footprint_scale",
+            "psf_px",
         ):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float):
@@ -251,6 +270,8 @@ class InverseOptions:
                 raise ValueError(f"{name}={value!r} but expected a finite number >= 0")
         if self.reference_albedo <= 0:
             raise ValueError(f"{self.reference_albedo=} but expected > 0")
+        if self.footprint_scale <= 0:
+            raise ValueError(f"{self.footprint_scale=} but expected > 0")
         starts = self.specular_fraction
         values = list(starts) if isinstance(starts, list | tuple) else [starts]
         if not values or any(
@@ -266,7 +287,7 @@ class InverseOptions:
         self.specular_fraction = (
             tuple(float(v) for v in values) if len(values) > 1 else float(values[0])
         )
-        for name in ("chroma_weighted", "extrapolation", "free_albedo"):
+        for name in ("chroma_weighted", "extrapolation", "free_albedo", "albedo_deblur"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name}={getattr(self, name)!r} but expected a bool")
         lobes = self.unresolved_lobes
@@ -312,6 +333,9 @@ class SampleSet:
     confidence : ndarray of shape (P,)
         ``kappa >= 0``.
     n_vertices, n_photos : int
+    footprint_px : ndarray of shape (P,), optional
+        Each sample's footprint side in pixels (``samples.npz``), for
+        ``InverseOptions.albedo_deblur``; positive where ``confidence > 0``.
     """
 
     vertex: np.ndarray
@@ -320,6 +344,7 @@ class SampleSet:
     confidence: np.ndarray
     n_vertices: int
     n_photos: int
+    footprint_px: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         p = self.vertex.shape[0]
@@ -341,6 +366,12 @@ class SampleSet:
         bad = int(np.count_nonzero(~np.isfinite(self.rgb[used])))
         if bad:
             raise ValueError(f"rgb holds {bad} NaN/Inf value(s) in samples of positive confidence")
+        if self.footprint_px is not None:
+            fp = np.asarray(self.footprint_px)
+            if fp.shape != (p,):
+                raise ValueError(f"footprint_px.shape={fp.shape} but expected ({p},)")
+            if not np.all(np.isfinite(fp[used])) or np.any(fp[used] <= 0):
+                raise ValueError("footprint_px holds values that are not positive and finite")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -400,7 +431,10 @@ class InverseResult:
         ``options.free_albedo_iterations``, also its ``rounds`` (per round: the robust
         objective after the lights and after the albedo, the RMSE, the vertices freed, the
         seconds, ``discarded`` for a round undone), whether they ``converged`` (met the
-        ``tol`` rule, or were stopped by a rise) and the ``objective_final``.
+        ``tol`` rule, or were stopped by a rise) and the ``objective_final``; with
+        ``options.albedo_deblur``, ``deblur``: :func:`relight.deblur.deblur_albedo`'s info,
+        the ``vertices`` solved, the robust objective before and after and the ``seconds``
+        (or ``skipped`` with the reason).
     vertex_specular : dict
         The pure specular materials of ``options.vertex_specular``: the ``iteration`` after
         which they were decided, their ``lobes`` (basis indices, in the order of the last
@@ -495,6 +529,7 @@ def invert(
     options: InverseOptions | None = None,
     *,
     progress: Callable[[dict[str, Any]], None] | None = None,
+    faces: np.ndarray | None = None,
 ) -> InverseResult:
     """Fit per-photo lighting and per-vertex reflectance to the samples.
 
@@ -507,6 +542,8 @@ def invert(
     options : InverseOptions, optional
     progress : callable, optional
         Called with each iteration's history entry.
+    faces : ndarray of shape (F, 3), int, optional
+        The mesh's triangles over the samples' vertices, for ``options.albedo_deblur``.
 
     Returns
     -------
@@ -523,7 +560,7 @@ def invert(
     setup = _prepare(transport, samples, opts)
     starts = opts.specular_fraction
     if not isinstance(starts, tuple):
-        result = _invert(transport, samples, opts, setup, progress=progress)
+        result = _invert(transport, samples, opts, setup, progress=progress, faces=faces)
         return _with_setup_seconds(result, setup)
     probes = [
         _invert(
@@ -556,7 +593,9 @@ def invert(
     if opts.max_iterations == 1:
         result = probes[best]
     else:
-        result = _invert(transport, samples, chosen, setup, progress=progress, resume=probes[best])
+        result = _invert(
+            transport, samples, chosen, setup, progress=progress, resume=probes[best], faces=faces
+        )
     result = _with_setup_seconds(result, setup)
     seconds = dict(result.seconds)
     seconds["total"] += others
@@ -751,6 +790,7 @@ def _invert(
     progress: Callable[[dict[str, Any]], None] | None = None,
     resume: InverseResult | None = None,
     final_step: bool = True,
+    faces: np.ndarray | None = None,
 ) -> InverseResult:
     """:func:`invert` from one start; ``resume``: go on from that result's iterations.
 
@@ -1234,14 +1274,49 @@ def _invert(
         free_v = _plausible(albedo, observed & (den > tiny).all(axis=1), opts.max_albedo_ratio)
         out = w_.copy()
         out[free_v, 0] = albedo[free_v]
-        # the gauge on the new albedo: every weight and material over s, the lights times s
+        out, c_ = meet_gauge(out)
+        return out, c_, int(free_v.sum())
+
+    def meet_gauge(out: Float64Array) -> tuple[Float64Array, Float64Array]:
+        """The gauge on a new albedo: every weight and material over s, the lights times s."""
         s_ = out[observed, 0].mean(axis=0) / opts.reference_albedo
         s_ = np.where(s_ > 0, s_, 1.0)
-        out /= s_[None, None, :]
+        out = out / s_[None, None, :]
         light[...] *= s_[None, None, None, :]
         a[...] *= s_[None, None, :].astype(np.float32)
         total_scale[...] /= s_
-        return out, c / s_[None, None, :], int(free_v.sum())
+        return out, c / s_[None, None, :]
+
+    def deblur_step(w_: Float64Array) -> tuple[Float64Array, Float64Array, dict[str, Any]]:
+        """The footprint's blur taken out of the free albedo (options.albedo_deblur)."""
+        from relight.deblur import deblur_albedo, footprint_blur
+
+        assert samples.footprint_px is not None and faces is not None
+        # The samples' own weights, not the IRLS ones: those of a vertex that the free albedo
+        # fits exactly (a vertex seen once) grow without bound and would claim no noise.
+        k_ = np.repeat(kappa[:, None], 3, axis=1)
+        k_ = k_ if final_factor is None else k_ * final_factor
+        k_ = np.where(used[:, None], k_, 0.0)
+        a0 = a[:, 0].astype(np.float64)
+        den = np.stack([np.bincount(vertex, k_[:, ch] * a0[:, ch] ** 2, n_v) for ch in range(3)], 1)
+        r_ = np.concatenate([residual(sl_, w_) for sl_ in ranges])
+        s2 = (k_ * r_**2).sum(axis=0) / np.maximum(k_.sum(axis=0), np.finfo(np.float64).tiny)
+        members = observed & (den > 0).all(axis=1)
+        variance = np.where(members[:, None], s2[None, :] / np.where(den > 0, den, 1.0), 1.0)
+        variance = np.maximum(variance, np.finfo(np.float64).tiny)
+        fp = np.asarray(samples.footprint_px, dtype=np.float64)
+        blur = footprint_blur(
+            fp[used],
+            vertex[used],
+            n_v,
+            footprint_scale=opts.footprint_scale,
+            psf_px=opts.psf_px,
+        )
+        new, info = deblur_albedo(w_[:, 0], variance, np.minimum(blur, 0.49), faces, members)
+        out = w_.copy()
+        out[:, 0] = new
+        out, c_ = meet_gauge(out)
+        return out, c_, {**info, "vertices": int(members.sum())}
 
     if final_step and opts.free_albedo and observed.any():
         t0 = time.perf_counter()
@@ -1319,6 +1394,33 @@ def _invert(
             albedo_step["rounds"] = rounds
             albedo_step["converged"] = rounds_converged
             albedo_step["objective_final"] = last
+        # ---- the footprint's blur out of the free albedo (options.albedo_deblur) ----------
+        if opts.albedo_deblur and (samples.footprint_px is None or faces is None):
+            albedo_step["deblur"] = {"skipped": "no sample footprints or mesh faces given"}
+            log.warning("inverse: albedo_deblur skipped: no sample footprints or mesh faces")
+        elif opts.albedo_deblur:
+            t0 = time.perf_counter()
+            objective_before, _ = robust(w)
+            w, c, info = deblur_step(w)
+            objective_after, _ = robust(w)
+            elapsed = time.perf_counter() - t0
+            seconds["blending"] += elapsed
+            albedo_step["deblur"] = {
+                **info,
+                "objective_before": objective_before,
+                "objective_after": objective_after,
+                "seconds": round(elapsed, 3),
+            }
+            log.info(
+                "inverse: footprint deblur of %d vertices (median blur %.3g, detail variance "
+                "%s): robust objective %.6g -> %.6g, %.1f s",
+                info["vertices"],
+                info["median_blur"] if info["median_blur"] is not None else float("nan"),
+                ", ".join("-" if t is None else f"{t:.3g}" for t in info["tau2"]),
+                objective_before,
+                objective_after,
+                elapsed,
+            )
     if observed.any():
         mean_albedo = w[observed, 0].mean(axis=0)
         unmet = [
@@ -1450,10 +1552,13 @@ def run_relight(
         confidence=data["confidence"][index].astype(np.float64),
         n_vertices=mesh_.n_vertices,
         n_photos=len(present),
+        footprint_px=(
+            data["footprint_px"][index].astype(np.float64) if "footprint_px" in data else None
+        ),
     )
     # metrics.json records the lobes that unresolved_error applied to
     options = with_unresolved_lobes(options, basis, rows.resolution)
-    result = invert(rows, sample_set, options)
+    result = invert(rows, sample_set, options, faces=mesh_.faces)
     kept = [names[i] for i in present]
     model = RelightModel(
         light=result.light,

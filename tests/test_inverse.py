@@ -779,6 +779,48 @@ class TestInvert:
         off = dataclasses.replace(hued["opts"], free_albedo=False, free_albedo_iterations=8)
         assert invert(t, hued["samples"], off).free_albedo == {}
 
+    def test_albedo_deblur_takes_the_footprints_blur_out(self, problem, hued):
+        """Samples that see each vertex blended with its 1-ring (b = 0.27, the blur of 2.2 px
+        footprints; faces from a convex hull) give a blurred free albedo; the
+        deblur step recovers more of the truth (measured: 23.90 -> 31.87 dB), meets the gauge
+        again and is recorded; without footprints or faces it is skipped and says so."""
+        from scipy.spatial import ConvexHull
+
+        from relight.deblur import footprint_blur, ring_mean
+
+        t: Transport = problem["transport"]
+        s: SampleSet = hued["samples"]
+        w_true = hued["w_true"]
+        # a triangulation over the vertices: the blur's 1-rings (the problem has no mesh)
+        faces = ConvexHull(_unit(np.random.default_rng(5).normal(size=(s.n_vertices, 3)))).simplices
+        footprint = np.full(len(s.vertex), 2.2)
+        b = footprint_blur(footprint, s.vertex, s.n_vertices)
+        mean, _ = ring_mean(faces, np.ones(s.n_vertices, bool))
+        w_blur = (1 - b)[:, None, None] * w_true + b[:, None, None] * np.einsum(
+            "uv,vbc->ubc", mean.toarray(), w_true
+        )
+        rgb = np.zeros_like(s.rgb)
+        for i, sl in enumerate(photo_ranges(s.photo, s.n_photos)):
+            hat = haar2d(problem["lights"][i].transpose(2, 0, 1)).transpose(1, 2, 0)
+            rgb[sl] = t.subset(sl).radiance(hat, w_blur[s.vertex[sl]])
+        blurred = dataclasses.replace(s, rgb=rgb, footprint_px=footprint)
+        opts = hued["opts"]
+        plain = invert(t, blurred, opts, faces=faces)
+        sharp = invert(t, blurred, dataclasses.replace(opts, albedo_deblur=True), faces=faces)
+        scores = [
+            psnr_hdr(r.weights[r.observed, 0], w_true[r.observed, 0], scale=True)
+            for r in (plain, sharp)
+        ]
+        assert scores[1] > scores[0] + 4.0, scores
+        step = sharp.free_albedo["deblur"]
+        assert step["vertices"] == sharp.observed.sum() and all(step["cg_converged"])
+        np.testing.assert_allclose(step["median_blur"], 0.269, atol=0.002)
+        np.testing.assert_allclose(sharp.weights[sharp.observed, 0].mean(axis=0), 0.5, rtol=1e-9)
+        assert "deblur" not in plain.free_albedo
+        skipped = invert(t, blurred, dataclasses.replace(opts, albedo_deblur=True))
+        assert "skipped" in skipped.free_albedo["deblur"]
+        np.testing.assert_array_equal(skipped.weights, plain.weights)
+
     def test_free_albedo_rounds_stop_by_tol_and_undo_a_rise(self, problem, hued, monkeypatch):
         """With ``tol`` 1e-2 the rounds stop before the cap; a round whose lights
         raise the objective (maps rotated from the second round's on) is undone: the result

@@ -35,6 +35,7 @@ rule relight:
         metrics=f"{RESULTS}/{{scene}}/relight/metrics.json",
     params:
         options=config["inverse"],
+        footprint_scale=config["samples"]["footprint_scale"],
         reflectance=scene_reflectance,
         base_dir=scene_dir,
     log:

@@ -262,6 +262,21 @@ properties:
           tol in a round (a round that raises it is undone). 0 runs the free albedo step
           alone; without free_albedo there are no rounds.
         default: 30
+      albedo_deblur:
+        type: boolean
+        description: >
+          With free_albedo, last, undo the footprint's blur of the free albedo (a vertex's
+          samples see it blended with its 1-ring): the blur per vertex from its samples'
+          footprints (samples.footprint_scale, psf_px), regularised by each vertex's
+          least-squares variance; the gauge is met again.
+        default: true
+      psf_px:
+        type: number
+        minimum: 0
+        description: >
+          The photos' point spread for albedo_deblur: a Gaussian's standard deviation in
+          pixels.
+        default: 0.5
       vertex_specular_share:
         type: number
         minimum: 0

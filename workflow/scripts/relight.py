@@ -16,6 +16,7 @@ run_relight(
     options=replace(
         options_from_config(snakemake.params.options, reflectance["n_materials"]),
         threads=snakemake.threads,
+        footprint_scale=snakemake.params.footprint_scale,
     ),
     model_out=snakemake.output.model,
     materials_out=snakemake.output.materials,
