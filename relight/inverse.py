@@ -569,6 +569,7 @@ def invert(
             replace(opts, specular_fraction=f, max_iterations=1),
             setup,
             final_step=opts.max_iterations == 1,
+            faces=faces,
         )
         for f in starts
     ]
