@@ -31,6 +31,8 @@ import numpy.typing as npt
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from relight.mesh import vertex_adjacency
+
 __all__ = ["deblur_albedo", "footprint_blur", "ring_mean"]
 
 # The side of the footprint's square over the vertex spacing, per unit footprint_scale, on a
@@ -109,19 +111,8 @@ def ring_mean(faces: npt.ArrayLike, members: npt.ArrayLike) -> tuple[sp.csr_matr
     degree : ndarray of shape (k,)
         Their number.
     """
-    tri = np.asarray(faces, dtype=np.int64)
     keep = np.asarray(members, dtype=bool)
-    if tri.ndim != 2 or tri.shape[1] != 3:
-        raise ValueError(f"{tri.shape=} but expected (F, 3)")
-    index = np.full(keep.shape[0], -1, dtype=np.int64)
-    index[keep] = np.arange(int(keep.sum()))
-    i = np.concatenate([tri[:, 0], tri[:, 1], tri[:, 2], tri[:, 1], tri[:, 2], tri[:, 0]])
-    j = np.concatenate([tri[:, 1], tri[:, 2], tri[:, 0], tri[:, 0], tri[:, 1], tri[:, 2]])
-    i, j = index[i], index[j]
-    both = (i >= 0) & (j >= 0)
-    k = int(keep.sum())
-    adjacency = sp.csr_matrix((np.ones(int(both.sum())), (i[both], j[both])), shape=(k, k))
-    adjacency.data[:] = 1.0  # an edge shared by two faces counts once
+    adjacency = vertex_adjacency(np.asarray(faces), keep.shape[0])[keep][:, keep]
     degree = np.asarray(adjacency.sum(axis=1)).ravel()
     mean = sp.diags(1.0 / np.maximum(degree, 1.0)) @ adjacency
     return sp.csr_matrix(mean), degree

@@ -13,13 +13,22 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
+import scipy.sparse as sp
 
 from relight.imageio import atomic_path
 
 if TYPE_CHECKING:
     import trimesh
 
-__all__ = ["Mesh", "MeshError", "load_mesh", "save_mesh_ply", "vertex_areas", "vertex_normals"]
+__all__ = [
+    "Mesh",
+    "MeshError",
+    "load_mesh",
+    "save_mesh_ply",
+    "vertex_adjacency",
+    "vertex_areas",
+    "vertex_normals",
+]
 
 log = logging.getLogger(__name__)
 
@@ -63,6 +72,34 @@ class Mesh:
 def _face_cross(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     v0, v1, v2 = (vertices[faces[:, k]] for k in range(3))
     return np.cross(v1 - v0, v2 - v0)
+
+
+def vertex_adjacency(faces: np.ndarray, n_vertices: int) -> sp.csr_matrix:
+    """Symmetric vertex adjacency from the triangles' edges.
+
+    Parameters
+    ----------
+    faces : ndarray of shape (F, 3), int
+    n_vertices : int
+
+    Returns
+    -------
+    scipy.sparse.csr_matrix of shape (n_vertices, n_vertices), float64
+        1 where two vertices share an edge (once, however many faces share it), else 0.
+
+    Raises
+    ------
+    ValueError
+        If ``faces`` is not (F, 3).
+    """
+    f = np.asarray(faces, dtype=np.int64)
+    if f.ndim != 2 or f.shape[1] != 3:
+        raise ValueError(f"faces.shape={f.shape} but expected (F, 3)")
+    rows = np.concatenate([f[:, 0], f[:, 1], f[:, 2], f[:, 1], f[:, 2], f[:, 0]])
+    cols = np.concatenate([f[:, 1], f[:, 2], f[:, 0], f[:, 0], f[:, 1], f[:, 2]])
+    adjacency = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n_vertices, n_vertices))
+    adjacency.data[:] = 1.0  # an edge shared by two faces counts once
+    return adjacency
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -26,7 +26,7 @@ import pymeshlab
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from relight.mesh import vertex_normals
+from relight.mesh import vertex_adjacency, vertex_normals
 
 __all__ = [
     "CleanReport",
@@ -254,11 +254,7 @@ def _crop(v: np.ndarray, f: np.ndarray, crop: CropSpec) -> tuple[np.ndarray, np.
 
 def _vertex_rings(n: int, f: np.ndarray) -> sp.csr_matrix:
     """Symmetric vertex adjacency (n, n) from the face edges."""
-    i = np.concatenate([f[:, 0], f[:, 1], f[:, 2]])
-    j = np.concatenate([f[:, 1], f[:, 2], f[:, 0]])
-    adj = sp.coo_matrix((np.ones(len(i)), (i, j)), shape=(n, n)).tocsr()
-    adj = ((adj + adj.T) > 0).astype(np.float64)
-    return sp.csr_matrix(adj)
+    return vertex_adjacency(f, n)
 
 
 def _fix_spikes(

@@ -20,7 +20,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import scipy.sparse as sp
 
 from relight.brdf import BRDFBasis, CookTorrance, Lafortune, Lambert, Phong
 from relight.imageio import atomic_savez
@@ -139,11 +138,9 @@ def fill_unobserved(
     if observed.shape != (n_v,):
         raise ValueError(f"{observed.shape=} but expected ({n_v},)")
     out = np.where(observed.reshape((n_v,) + (1,) * (values.ndim - 1)), values, 0.0)
-    f = np.asarray(faces, dtype=np.int64)
-    rows = np.concatenate([f[:, 0], f[:, 1], f[:, 2], f[:, 1], f[:, 2], f[:, 0]])
-    cols = np.concatenate([f[:, 1], f[:, 2], f[:, 0], f[:, 0], f[:, 1], f[:, 2]])
-    adj = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n_v, n_v))
-    adj.data[:] = 1.0
+    from relight.mesh import vertex_adjacency
+
+    adj = vertex_adjacency(faces, n_v)
     done = observed.copy()
     flat = out.reshape(n_v, -1)
     for _ in range(sweeps):
